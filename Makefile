@@ -1,0 +1,29 @@
+# Two commands do all the set-up on a fresh machine:
+#   make bench   - gateway + simulated machine + scripted operator on the in-process virtual bus
+#   make test    - the test suite (what .ci/run calls)
+PYTHON ?= python3
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+STAMP   = $(VENV)/.installed
+
+.PHONY: bench test analyze benchmark clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+bench: $(STAMP)
+	$(BIN)/gateway bench
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+analyze: $(STAMP)
+	$(BIN)/gateway analyze --speed 0.39
+
+benchmark: $(STAMP)
+	$(BIN)/python benchmarks/bench_kinematics.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info
