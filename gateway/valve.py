@@ -1,0 +1,61 @@
+"""The valve characteristic: spool command (per mille) <-> flow to the cylinder <-> rod velocity.
+
+A pressure-compensated proportional section gives a flow roughly proportional to the spool travel beyond
+its deadband, up to the section's flow at full spool. The gateway inverts this (deadband compensation);
+the simulator runs it forward. Flow becomes rod velocity through the piston area when extending and the
+annulus area when retracting (eq. 7).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .kinematics.geometry import Cylinder, Machine
+
+SPOOL_FULL = 1000.0
+M3_S_TO_L_MIN = 60_000.0
+
+
+@dataclass(frozen=True)
+class ValveCharacteristic:
+    """Static model of one valve section: deadband (per mille) and flow at full spool (L/min)."""
+
+    flow_at_full_l_min: float
+    deadband_permille: float
+    min_flow_l_min: float = 0.5
+
+    def flow_l_min(self, spool_permille: float) -> float:
+        """Flow for a spool command: zero inside the deadband, then linear to full flow at +/-1000."""
+        s = min(max(spool_permille, -SPOOL_FULL), SPOOL_FULL)
+        travel = abs(s) - self.deadband_permille
+        if travel <= 0.0:
+            return 0.0
+        q = self.flow_at_full_l_min * travel / (SPOOL_FULL - self.deadband_permille)
+        return q if s > 0 else -q
+
+    def spool_permille(self, flow_l_min: float) -> float:
+        """Spool command for a wanted flow, with deadband compensation; flows below min_flow give 0 (closed)."""
+        q = abs(flow_l_min)
+        if q < self.min_flow_l_min:
+            return 0.0
+        s = self.deadband_permille + (SPOOL_FULL - self.deadband_permille) * min(q / self.flow_at_full_l_min, 1.0)
+        return s if flow_l_min > 0 else -s
+
+
+def flow_for_velocity_l_min(cylinder: Cylinder, velocity_m_s: float) -> float:
+    """Eq. 7 for one cylinder: signed flow (L/min) that moves the rod at velocity_m_s."""
+    area = cylinder.piston_area_m2 if velocity_m_s >= 0.0 else cylinder.annulus_area_m2
+    return area * velocity_m_s * M3_S_TO_L_MIN
+
+
+def velocity_for_flow_m_s(cylinder: Cylinder, flow_l_min: float) -> float:
+    """Inverse of eq. 7: rod velocity (m/s) that a signed flow (L/min) gives."""
+    area = cylinder.piston_area_m2 if flow_l_min >= 0.0 else cylinder.annulus_area_m2
+    return flow_l_min / M3_S_TO_L_MIN / area
+
+
+def machine_valves(machine: Machine) -> tuple[ValveCharacteristic, ValveCharacteristic, ValveCharacteristic]:
+    """The three valve sections as the machine file describes them (same section size for all three)."""
+    h = machine.hydraulics
+    v = ValveCharacteristic(h.valve_flow_l_min, h.valve_deadband_permille)
+    return (v, v, v)

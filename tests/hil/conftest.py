@@ -1,0 +1,60 @@
+"""Hardware-in-the-loop bench: tests that need a real SocketCAN ``vcan`` interface.
+
+They carry the ``hil`` marker, which the default pytest run deselects.  Run them
+inside the user-mode-Linux bench guest::
+
+    deploy/hil/run-in-guest -- .venv/bin/python -m pytest -m hil tests/hil -q
+
+or directly on a Linux box that has ``vcan0`` up (see deploy/hil/README.md).
+Where there is no ``vcan0`` they are skipped with a message saying so.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+HIL_CHANNEL = os.environ.get("LP19_HIL_CHANNEL", "vcan0")
+
+
+def socketcan_available(channel: str = HIL_CHANNEL) -> str | None:
+    """None when ``channel`` is a usable SocketCAN interface, else why not."""
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no AF_CAN"
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError as exc:
+        return f"the kernel has no SocketCAN ({exc})"
+    if not Path("/sys/class/net", channel).exists():
+        return f"no network interface {channel}"
+    return None
+
+
+def in_bench_guest() -> bool:
+    """True inside the guest started by deploy/hil/run-in-guest."""
+    return os.environ.get("LP19_HIL_GUEST") == "1"
+
+
+_WHY_NOT = socketcan_available()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if _WHY_NOT is None:
+        return
+    skip = pytest.mark.skip(
+        reason=f"HIL: {_WHY_NOT}; run via deploy/hil/run-in-guest or on a host with vcan0 up"
+    )
+    for item in items:
+        if item.get_closest_marker("hil") is not None:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def vcan_channel() -> str:
+    """Name of the SocketCAN interface the HIL tests use (``vcan0``)."""
+    if _WHY_NOT is not None:
+        pytest.skip(f"HIL: {_WHY_NOT}")
+    return HIL_CHANNEL
