@@ -1,0 +1,215 @@
+"""The gateway's configuration file (TOML): bus, addresses, loop timing, buttons, and every limit as data.
+
+Each section maps onto a frozen dataclass of the module that owns it (CoordinatorConfig, EstimatorConfig,
+safety Limits). Unknown keys are refused so a typo never silently leaves a default in force; every error
+names the file and the dotted field. deploy/gateway.example.toml lists every field with a comment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from .coordinator import CoordinatorConfig
+from .errors import ConfigError
+from .estimator import EstimatorConfig
+from .safety import Limits
+
+T = TypeVar("T")
+SPEED_MODES = ("standard", "diverter")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """python-can bus; a field left out (None) is taken from python-can's own configuration."""
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = 250_000
+
+
+@dataclass(frozen=True)
+class AddressConfig:
+    """J1939 source addresses: the joystick's (configurable per machine), the sensors', the gateway's."""
+
+    joystick_sa: int = 0x13
+    boom_sensor_sa: int = 0x30
+    arm_sensor_sa: int = 0x31
+    stand_sensor_sa: int = 0x32
+    gateway_sa: int = 0x2A
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Cycle and transmit periods."""
+
+    cycle_s: float = 0.010
+    status_period_s: float = 0.100
+    counters_period_s: float = 1.0
+    dm1_period_s: float = 1.0
+    bam_gap_s: float = 0.050
+
+
+@dataclass(frozen=True)
+class ButtonConfig:
+    """Which BJM1 button (1..12) does what."""
+
+    enable: int = 1
+    mode_toggle: int = 2
+    stand_extend: int = 3
+    stand_retract: int = 4
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    """The whole gateway configuration."""
+
+    source: str = "<defaults>"
+    machine_file: str | None = None
+    speed_mode: str = "standard"
+    bus: BusConfig = BusConfig()
+    addresses: AddressConfig = AddressConfig()
+    loop: LoopConfig = LoopConfig()
+    buttons: ButtonConfig = ButtonConfig()
+    coordination: CoordinatorConfig = CoordinatorConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+    safety: Limits = field(default_factory=Limits)
+
+    @property
+    def diverter(self) -> bool:
+        """True in the diverter speed mode (0.67 m/s)."""
+        return self.speed_mode == "diverter"
+
+    @property
+    def sensor_sas(self) -> tuple[int, int, int]:
+        """Sensor source addresses in cylinder order."""
+        a = self.addresses
+        return (a.boom_sensor_sa, a.arm_sensor_sa, a.stand_sensor_sa)
+
+
+def _convert(source: str, dotted: str, value: Any, kind: Any, default: Any) -> Any:
+    """Check one TOML value against the dataclass field's type; positive numbers unless the default is 0."""
+    text = kind if isinstance(kind, str) else getattr(kind, "__name__", str(kind))
+    if "bool" in text:
+        if not isinstance(value, bool):
+            raise ConfigError(source, dotted, f"must be true or false, got {value!r}")
+        return value
+    if "float" in text:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(source, dotted, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(source, dotted, f"must be finite, got {value}")
+        if value < 0.0 or (value == 0.0 and default not in (0, 0.0)):
+            raise ConfigError(source, dotted, f"must be positive, got {value:g}")
+        return value
+    if "int" in text:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(source, dotted, f"must be an integer, got {value!r}")
+        if value < 0 or (value == 0 and default != 0):
+            raise ConfigError(source, dotted, f"must be positive, got {value}")
+        return value
+    if "str" in text:
+        if not isinstance(value, str) or not value:
+            raise ConfigError(source, dotted, f"must be a non-empty string, got {value!r}")
+        return value
+    raise ConfigError(source, dotted, f"unsupported setting type {text}")
+
+
+def _section(cls: type[T], table: Any, source: str, name: str) -> T:
+    """Build a dataclass from a TOML table, refusing unknown keys and badly typed values."""
+    if not isinstance(table, dict):
+        raise ConfigError(source, name, "must be a table (a [section])")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in fields:
+            raise ConfigError(source, f"{name}.{key}", f"unknown setting (known: {', '.join(sorted(fields))})")
+        f = fields[key]
+        values[key] = _convert(source, f"{name}.{key}", value, f.type, f.default)
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(source, name, str(exc)) from None
+
+
+def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
+    """Build and check a GatewayConfig from parsed TOML."""
+    sections = {"bus": BusConfig, "addresses": AddressConfig, "loop": LoopConfig, "buttons": ButtonConfig,
+                "coordination": CoordinatorConfig, "estimator": EstimatorConfig, "safety": Limits}
+    top = {"machine_file", "speed_mode"}
+    for key in data:
+        if key not in sections and key not in top:
+            raise ConfigError(source, key, f"unknown section (known: {', '.join(sorted(set(sections) | top))})")
+    built = {name: _section(cls, data[name], source, name) for name, cls in sections.items() if name in data}
+    speed_mode = data.get("speed_mode", "standard")
+    if speed_mode not in SPEED_MODES:
+        raise ConfigError(source, "speed_mode", f"must be one of {', '.join(SPEED_MODES)}, got {speed_mode!r}")
+    machine_file = data.get("machine_file")
+    if machine_file is not None:
+        if not isinstance(machine_file, str) or not machine_file:
+            raise ConfigError(source, "machine_file", f"must be a path, got {machine_file!r}")
+        path = Path(machine_file)
+        if not path.is_absolute() and source not in ("<defaults>",):
+            path = Path(source).parent / path
+        machine_file = str(path)
+    cfg = GatewayConfig(source=source, machine_file=machine_file, speed_mode=speed_mode, **built)
+    _check(cfg)
+    return cfg
+
+
+def _check(cfg: GatewayConfig) -> None:
+    """Cross-field rules that a single value cannot express."""
+    src = cfg.source
+    for name in ("joystick_sa", "boom_sensor_sa", "arm_sensor_sa", "stand_sensor_sa", "gateway_sa"):
+        sa = getattr(cfg.addresses, name)
+        if not 0 <= sa <= 253:
+            raise ConfigError(src, f"addresses.{name}", f"a J1939 source address is 0..253, got {sa}")
+    sas = [cfg.addresses.joystick_sa, *cfg.sensor_sas, cfg.addresses.gateway_sa]
+    if len(set(sas)) != len(sas):
+        raise ConfigError(src, "addresses", f"source addresses must differ, got {[hex(s) for s in sas]}")
+    buttons = dataclasses.asdict(cfg.buttons)
+    for name, n in buttons.items():
+        if not 1 <= n <= 12:
+            raise ConfigError(src, f"buttons.{name}", f"BJM1 has buttons 1..12, got {n}")
+    if len(set(buttons.values())) != len(buttons):
+        raise ConfigError(src, "buttons", f"each function needs its own button, got {buttons}")
+    c = cfg.coordination
+    if not 0.0 <= c.deadband < 0.5:
+        raise ConfigError(src, "coordination.deadband", f"must be in 0..0.5, got {c.deadband:g}")
+    if not 0.0 <= c.expo <= 1.0:
+        raise ConfigError(src, "coordination.expo", f"must be in 0..1, got {c.expo:g}")
+    if c.brake_accel_m_s2 > c.max_accel_m_s2:
+        raise ConfigError(src, "coordination.brake_accel_m_s2",
+                          f"must not exceed max_accel_m_s2 ({c.max_accel_m_s2:g}), got {c.brake_accel_m_s2:g}")
+    lp = cfg.loop
+    if not 0.001 <= lp.cycle_s <= 0.1:
+        raise ConfigError(src, "loop.cycle_s", f"must be 0.001..0.1 s, got {lp.cycle_s:g}")
+    for name in ("status_period_s", "counters_period_s", "dm1_period_s"):
+        if getattr(lp, name) < lp.cycle_s:
+            raise ConfigError(src, f"loop.{name}", f"must be at least the cycle ({lp.cycle_s:g} s)")
+    if cfg.bus.bitrate is not None and cfg.bus.bitrate not in (125_000, 250_000, 500_000, 1_000_000):
+        raise ConfigError(src, "bus.bitrate", f"must be a CAN bitrate (125000, 250000, 500000, 1000000), "
+                                              f"got {cfg.bus.bitrate}")
+
+
+def load_config(path: str | Path | None = None) -> GatewayConfig:
+    """Load a gateway config file; None gives the defaults. Bad input raises ConfigError (exit code 2)."""
+    if path is None:
+        return GatewayConfig()
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(source, None, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(source, None, f"cannot read: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, None, f"not valid TOML: {exc}") from None
+    return parse_config(data, source)

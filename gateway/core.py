@@ -1,0 +1,282 @@
+"""The gateway's cycle as a pure step: received frames in, frames to send out; no bus, no clock.
+
+    decode (codec) -> integrity events and counters -> Kalman filters (estimator) -> pose
+    -> candidate command (coordinator) -> supervisor (safety) -> setpoints, neutral unless ACTIVE
+    -> final actuator clamp -> valve frames every cycle, status / counters / DM1 on their periods.
+
+The runner (gateway.runtime) owns the bus and the clock and calls step() once per cycle; the bench, the
+tests and the soak run call the same step() with a simulated clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Iterable
+
+from . import coordinator as co
+from . import safety
+from .codec import (
+    ActiveMode, CounterCheck, CounterResult, Frame, GatewayDatabase, GatewayState, JoystickFrame, Rejected,
+    RejectReason, SensorFrame, SpeedMode, ValveState,
+)
+from .config import GatewayConfig
+from .estimator import CylinderEstimator
+from .j1939 import Lamps as DmLamps
+from .kinematics import modes
+from .kinematics.geometry import Machine
+
+JOYSTICK_ERROR_RAW = 1022
+JOYSTICK_NOT_AVAILABLE_RAW = 1023
+STROKE_TOLERANCE_M = 0.005
+"""A rod reading this far outside 0..stroke is a position outside the stroke (sensor or mechanics fault)."""
+
+_EVENT_OF_REJECT = {
+    RejectReason.WRONG_LENGTH: safety.EventKind.WRONG_LENGTH,
+    RejectReason.BAD_CHECKSUM: safety.EventKind.BAD_CHECKSUM,
+    RejectReason.OUT_OF_RANGE: safety.EventKind.OUT_OF_RANGE,
+    RejectReason.NOT_AVAILABLE: safety.EventKind.NOT_AVAILABLE,
+    RejectReason.INCONSISTENT: safety.EventKind.OUT_OF_RANGE,
+}
+_SOURCE_OF_MESSAGE = {"BJM1": safety.Source.JOYSTICK, "CylBoomPosition": safety.Source.BOOM,
+                      "CylArmPosition": safety.Source.ARM, "CylStandPosition": safety.Source.STAND}
+_BUS_RECOMMENDATION = {
+    safety.Recommendation.NONE: modes.Recommendation.NONE,
+    safety.Recommendation.WAIT_FOR_INPUTS: modes.Recommendation.NONE,
+    safety.Recommendation.RELEASE_TO_NEUTRAL: modes.Recommendation.RELEASE_TO_NEUTRAL,
+    safety.Recommendation.PRESS_ENABLE: modes.Recommendation.PRESS_ENABLE,
+    safety.Recommendation.FAULT: modes.Recommendation.FAULT,
+}
+
+
+@dataclass
+class CycleReport:
+    """What one cycle decided, for the status frame, the log, the bench and the tests."""
+
+    now_s: float
+    state: GatewayState
+    mode: ActiveMode
+    spool_permille: tuple[float, float, float]
+    pose: co.Pose | None
+    speed_cap: float
+    flags: int
+    recommendation: int
+    active_faults: frozenset[safety.Fault]
+    caps: dict[str, float]
+    cgd_velocity_m_s: tuple[float, float]
+
+
+@dataclass
+class _JoystickSeen:
+    frame: JoystickFrame | None = None
+    at_s: float | None = None
+
+
+@dataclass
+class GatewayCore:
+    """State of the running gateway between cycles, and the step that advances it."""
+
+    config: GatewayConfig
+    machine: Machine
+    db: GatewayDatabase = field(init=False)
+    counters: dict[RejectReason, int] = field(init=False)
+    report: CycleReport | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        cfg = self.config
+        self.db = GatewayDatabase(joystick_sa=cfg.addresses.joystick_sa, sensor_sas=cfg.sensor_sas,
+                                  gateway_sa=cfg.addresses.gateway_sa)
+        self.coordinator = co.Coordinator(self.machine, cfg.coordination)
+        self.counters = {r: 0 for r in RejectReason}
+        self.estimators = [CylinderEstimator(cfg.estimator) for _ in range(3)]
+        self.counter_checks = [CounterCheck() for _ in range(3)]
+        self.supervisor = safety.SupervisorState()
+        self.co_state = co.CoordinatorState()
+        self.mode = ActiveMode.COORDINATED
+        self.joystick = _JoystickSeen()
+        self.last_cycle_s: float | None = None
+        self.valve_counter = 0
+        self.next_status_s = 0.0
+        self.next_counters_s = 0.0
+        self.next_dm1_s = 0.0
+        self.pending_tp: deque[tuple[float, Frame]] = deque()
+        self.rejected_log: list[tuple[float, Rejected]] = []
+        self.frames_received = 0
+
+    def _receive(self, now_s: float, frames: Iterable[tuple[int, bytes, bool]]) -> list[safety.IntegrityEvent]:
+        """Decode every received frame; count every rejected one; feed sensors to their filters."""
+        events: list[safety.IntegrityEvent] = []
+        for arbitration_id, data, is_extended in frames:
+            self.frames_received += 1
+            d = self.db.decode(arbitration_id, data, is_extended)
+            if isinstance(d, Rejected):
+                self.counters[d.reason] += 1
+                self.rejected_log.append((now_s, d))
+                source = _SOURCE_OF_MESSAGE.get(d.message_name or "")
+                kind = _EVENT_OF_REJECT.get(d.reason)
+                if source is not None and kind is not None:
+                    events.append(safety.IntegrityEvent(source, kind))
+            elif isinstance(d, JoystickFrame):
+                self.joystick = _JoystickSeen(d, now_s)
+                if d.reason is RejectReason.OUT_OF_RANGE:
+                    self.counters[RejectReason.OUT_OF_RANGE] += 1
+                    events.append(safety.IntegrityEvent(safety.Source.JOYSTICK, safety.EventKind.OUT_OF_RANGE))
+                elif not d.valid:
+                    self.counters[RejectReason.NOT_AVAILABLE if d.reason is RejectReason.NOT_AVAILABLE
+                                  else RejectReason.INCONSISTENT] += 1
+                else:
+                    events.append(safety.IntegrityEvent(safety.Source.JOYSTICK, safety.EventKind.GOOD))
+            elif isinstance(d, SensorFrame):
+                events.append(self._sensor(now_s, d))
+            else:
+                self.counters[RejectReason.OTHER_SOURCE] += 1
+        return events
+
+    def _sensor(self, now_s: float, d: SensorFrame) -> safety.IntegrityEvent:
+        """Counter check, then the Kalman update; a replayed counter is stale data and is not used."""
+        i = int(d.cylinder)
+        source = safety.CYLINDERS[i]
+        result = self.counter_checks[i].check(d.counter)
+        if result in (CounterResult.REPEAT, CounterResult.JUMP):
+            self.counters[RejectReason.BAD_COUNTER] += 1
+            if result is CounterResult.REPEAT:
+                return safety.IntegrityEvent(source, safety.EventKind.BAD_COUNTER)
+        est = self.estimators[i]
+        if not math.isfinite(d.rod_m):
+            return safety.IntegrityEvent(source, safety.EventKind.OUT_OF_RANGE)
+        if not est.initialised:
+            est.reset(d.rod_m, now_s)
+        else:
+            est.update(d.rod_m, now_s)
+        kind = safety.EventKind.BAD_COUNTER if result is CounterResult.JUMP else safety.EventKind.GOOD
+        return safety.IntegrityEvent(source, kind)
+
+    def _inputs(self, now_s: float, events: list[safety.IntegrityEvent], command_finite: bool,
+                compute_ok: bool) -> safety.CycleInputs:
+        """Assemble what the supervisor checks this cycle."""
+        js = self.joystick.frame
+        b = self.config.buttons
+        if js is None:
+            joystick = safety.JoystickInput()
+        else:
+            raws = (js.x_raw, js.y_raw)
+            na = JOYSTICK_NOT_AVAILABLE_RAW in raws
+            error = (not js.valid) and not na and js.reason is not RejectReason.OUT_OF_RANGE
+            joystick = safety.JoystickInput(
+                age_s=now_s - self.joystick.at_s, error=error or JOYSTICK_ERROR_RAW in raws, not_available=na,
+                neutral=js.valid and js.neutral, enable_pressed=js.pressed(b.enable),
+                mode_toggle_pressed=js.pressed(b.mode_toggle))
+        sensors = []
+        for est, cyl in zip(self.estimators, self.machine.cylinders):
+            rod = est.rod_m
+            in_stroke = (not est.initialised) or (-STROKE_TOLERANCE_M <= rod <= cyl.stroke_m + STROKE_TOLERANCE_M)
+            sensors.append(safety.SensorInput(age_s=est.age_s(now_s), innovation_fault=est.innovation_fault,
+                                              in_stroke=in_stroke))
+        return safety.CycleInputs(now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
+                                  command_finite=command_finite, compute_ok=compute_ok)
+
+    def _pose(self) -> co.Pose | None:
+        """The filtered pose, or None until every sensor has been seen."""
+        if not all(e.initialised for e in self.estimators):
+            return None
+        ext = tuple(e.rod_m for e in self.estimators)
+        vel = tuple(e.velocity_m_s for e in self.estimators)
+        return co.pose_from_rods(self.machine, ext, vel)  # type: ignore[arg-type]
+
+    def _command(self) -> co.Command:
+        """The operator's lever command from the latest valid joystick frame (neutral otherwise)."""
+        js = self.joystick.frame
+        if js is None or not js.valid:
+            return co.Command(0.0, 0.0)
+        b = self.config.buttons
+        stand = float(js.pressed(b.stand_extend)) - float(js.pressed(b.stand_retract))
+        return co.Command(js.x, js.y, stand)
+
+    def _candidate(self, pose: co.Pose | None, dt_s: float) -> tuple[co.CoordinatorState, co.Output | None, bool]:
+        """The command the coordinator would send if motion were allowed; (state, output, compute_ok)."""
+        if pose is None or not pose.valid or self.supervisor.state != safety.State.ACTIVE:
+            return co.reset(self.co_state), None, pose is None or pose.valid
+        try:
+            if self.mode == ActiveMode.MANUAL:
+                return self.co_state, self.coordinator.manual(pose, self._command(), self.config.diverter), True
+            return (*self.coordinator.coordinated(self.co_state, pose, self._command(), dt_s,
+                                                  self.config.diverter), True)
+        except (ArithmeticError, ValueError):
+            return co.reset(self.co_state), None, False
+
+    def step(self, now_s: float, frames: Iterable[tuple[int, bytes, bool]]) -> list[Frame]:
+        """One gateway cycle at time now_s (s, monotonic) with the frames received since the last one."""
+        dt = self.config.loop.cycle_s if self.last_cycle_s is None else max(0.0, now_s - self.last_cycle_s)
+        self.last_cycle_s = now_s
+        for est in self.estimators:
+            est.predict(dt)
+        events = self._receive(now_s, frames)
+        pose = self._pose()
+        new_co, out, compute_ok = self._candidate(pose, dt)
+        finite = out is None or all(math.isfinite(s) for s in out.spool_permille)
+        inputs = self._inputs(now_s, events, finite, compute_ok)
+        self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
+        if decision.reset_estimators:
+            for est in self.estimators:
+                if est.initialised:
+                    est.reset(est.rod_m, now_s)
+                for c in self.counter_checks:
+                    c.reset()
+        if decision.toggle_mode:
+            self.mode = ActiveMode.MANUAL if self.mode == ActiveMode.COORDINATED else ActiveMode.COORDINATED
+        moving = decision.motion_allowed and out is not None and finite
+        spools = self._clamp(pose, out.spool_permille) if moving else co.NEUTRAL  # type: ignore[union-attr]
+        self.co_state = new_co if moving else co.reset(self.co_state)
+        state = GatewayState(int(decision.state))
+        flags = out.flags if (moving and out is not None) else 0
+        rec = int(out.recommendation) if (moving and out is not None) else int(
+            _BUS_RECOMMENDATION[decision.recommendation])
+        cap = out.speed_cap if (moving and out is not None) else 0.0
+        self.report = CycleReport(now_s, state, self.mode, spools, pose, cap, flags, rec, decision.active_faults,
+                                  dict(out.caps) if (moving and out is not None) else {},
+                                  out.cgd_velocity_m_s if (moving and out is not None) else (0.0, 0.0))
+        return self._transmit(now_s, decision, spools, state, pose, cap, flags, rec)
+
+    def _clamp(self, pose: co.Pose | None, spools: tuple[float, ...]) -> tuple[float, float, float]:
+        """Last line of defence: within +/-1000 and never driving a rod further into an end stop."""
+        out = []
+        for i, s in enumerate(spools):
+            s = max(-1000.0, min(1000.0, s))
+            if pose is not None:
+                ext = pose.extension_m[i]
+                if (s > 0 and ext >= self.machine.cylinders[i].stroke_m) or (s < 0 and ext <= 0.0):
+                    s = 0.0
+            out.append(s)
+        return tuple(out)  # type: ignore[return-value]
+
+    def _transmit(self, now_s: float, decision: safety.Decision, spools: tuple[float, ...], state: GatewayState,
+                  pose: co.Pose | None, cap: float, flags: int, rec: int) -> list[Frame]:
+        """Valve frames every cycle; status, counters, DM1 (and BAM packets) when they fall due."""
+        frames: list[Frame] = []
+        failsafe = state == GatewayState.FAULT
+        for i, s in enumerate(spools):
+            s = round(s)
+            vs = ValveState.EXTEND if s > 0 else ValveState.RETRACT if s < 0 else ValveState.BLOCK
+            frames.append(self.db.encode_valve(i, s, vs, failsafe and s == 0, self.valve_counter))
+        self.valve_counter = (self.valve_counter + 1) % 16
+        lp = self.config.loop
+        if now_s >= self.next_status_s:
+            self.next_status_s = now_s + lp.status_period_s
+            x = pose.x_m if pose is not None and pose.valid else None
+            y = pose.y_m if pose is not None and pose.valid else None
+            speed = SpeedMode.DIVERTER if self.config.diverter else SpeedMode.STANDARD
+            frames.append(self.db.encode_status(state, self.mode, speed, min(max(cap, 0.0), 1.0), x, y,
+                                                flags & 0xFF, rec))  # type: ignore[arg-type]
+        if now_s >= self.next_counters_s:
+            self.next_counters_s = now_s + lp.counters_period_s
+            frames.append(self.db.encode_counters(self.counters))
+        if decision.dm1_changed or now_s >= self.next_dm1_s:
+            self.next_dm1_s = now_s + lp.dm1_period_s
+            lamps = DmLamps(amber_warning=decision.lamps.amber_warning, red_stop=decision.lamps.red_stop)
+            dm1 = self.db.encode_dm1(lamps, list(decision.dtcs))
+            frames.append(dm1[0])
+            self.pending_tp = deque((now_s + k * lp.bam_gap_s, f) for k, f in enumerate(dm1[1:], start=1))
+        while self.pending_tp and self.pending_tp[0][0] <= now_s + 1e-9:
+            frames.append(self.pending_tp.popleft()[1])
+        return frames
