@@ -8,6 +8,8 @@ every frame in and out written to a python-can log (.log candump text, .blf, .as
 from __future__ import annotations
 
 import math
+import os
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +67,26 @@ class FrameLog:
         self._writer.stop()
 
 
+class SystemdNotifier:
+    """sd_notify over $NOTIFY_SOCKET (READY, WATCHDOG); a no-op when not started by systemd."""
+
+    def __init__(self) -> None:
+        addr = os.environ.get("NOTIFY_SOCKET")
+        self._sock: socket.socket | None = None
+        self._addr = ""
+        if addr:
+            self._addr = "\0" + addr[1:] if addr.startswith("@") else addr
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+    def notify(self, message: str) -> None:
+        """Send one notification; failures are ignored (systemd's watchdog then acts)."""
+        if self._sock is not None:
+            try:
+                self._sock.sendto(message.encode(), self._addr)
+            except OSError:
+                pass
+
+
 @dataclass
 class LoopStats:
     """Timing of a real-time run: cycles, overruns and the measured cycle period."""
@@ -103,6 +125,8 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
     """Run the gateway at its fixed cycle until duration_s has passed or should_stop() is true."""
     cycle = core.config.loop.cycle_s
     stats = LoopStats()
+    systemd = SystemdNotifier()
+    systemd.notify("READY=1")
     start = clock()
     deadline = start
     last = None
@@ -128,6 +152,8 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
             for f in out:
                 log.write(now, f.arbitration_id, f.data, True, False)
         stats.cycles += 1
+        if stats.cycles % 20 == 0:
+            systemd.notify("WATCHDOG=1")
         if on_cycle is not None:
             on_cycle(core)
         deadline += cycle
