@@ -18,6 +18,8 @@ import cantools
 from cantools.database.can import Message
 
 from dbc import DBC_PATH
+from gateway.kinematics.modes import Mode as UnfavourableFlag
+from gateway.kinematics.modes import Recommendation
 from gateway.j1939 import (
     DM1_PRIORITY,
     PGN_DM1,
@@ -132,40 +134,11 @@ CGD_SPEED_M_S: Mapping[SpeedMode, float] = {SpeedMode.STANDARD: 0.39, SpeedMode.
 """Representative CGD speed of each speed mode (paper: without / with diverter)."""
 
 
-class UnfavourableFlag(enum.IntFlag):
-    """Active unfavourable-mode flags; bit i is GatewayStatus signal UNFAV_SIGNALS[i]."""
-
-    ROD_ACCEL = 1 << 0
-    ROD_JERK = 1 << 1
-    MAX_REACH = 1 << 2
-    MIN_REACH = 1 << 3
-    STROKE_END = 1 << 4
-    PUMP_FLOW = 1 << 5
-    SINGULARITY = 1 << 6
-    VELOCITY_RATIO = 1 << 7
-
-
 UNFAV_SIGNALS: tuple[str, ...] = (
     "UnfavRodAccel", "UnfavRodJerk", "UnfavMaxReach", "UnfavMinReach",
     "UnfavStrokeEnd", "UnfavPumpFlow", "UnfavSingularity", "UnfavVelocityRatio",
 )
 """GatewayStatus 1-bit signal names in UnfavourableFlag bit order."""
-
-
-class Recommendation(enum.IntEnum):
-    """Recommendation code for the cab display."""
-
-    NONE = 0
-    REDUCE_SPEED = 1
-    APPROACHING_MAX_REACH = 2
-    APPROACHING_MIN_REACH = 3
-    STROKE_END = 4
-    PUMP_FLOW_LIMIT = 5
-    NEAR_SINGULARITY = 6
-    CYLINDERS_OUT_OF_STEP = 7
-    RELEASE_JOYSTICK_TO_NEUTRAL = 8
-    PRESS_ENABLE = 9
-    FAULT_SEE_DM1 = 10
 
 
 COUNTER_SIGNALS: tuple[str, ...] = (
