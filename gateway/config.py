@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 from .coordinator import CoordinatorConfig
 from .errors import ConfigError
 from .estimator import EstimatorConfig
-from .safety import Limits
+from .safety import Limits, limits_valid
 
 T = TypeVar("T")
 SPEED_MODES = ("standard", "diverter")
@@ -186,6 +186,9 @@ def _check(cfg: GatewayConfig) -> None:
     if c.brake_accel_m_s2 > c.max_accel_m_s2:
         raise ConfigError(src, "coordination.brake_accel_m_s2",
                           f"must not exceed max_accel_m_s2 ({c.max_accel_m_s2:g}), got {c.brake_accel_m_s2:g}")
+    if not limits_valid(cfg.safety):
+        raise ConfigError(src, "safety", "thresholds inconsistent: need 1 <= integrity_fault_threshold <= "
+                                         "integrity_count_max and occurrence_count_max <= 126")
     lp = cfg.loop
     if not 0.001 <= lp.cycle_s <= 0.1:
         raise ConfigError(src, "loop.cycle_s", f"must be 0.001..0.1 s, got {lp.cycle_s:g}")

@@ -1,0 +1,96 @@
+"""The gateway config file: defaults, the example in deploy/, and every error path naming file and field."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from gateway.config import GatewayConfig, load_config, parse_config
+from gateway.errors import ConfigError
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "gateway.example.toml"
+
+
+def test_defaults_match_the_brief():
+    cfg = load_config(None)
+    assert cfg.loop.cycle_s == 0.010
+    assert cfg.bus.bitrate == 250_000
+    assert cfg.safety.joystick_timeout_s == pytest.approx(0.060)
+    assert (cfg.coordination.speed_standard_m_s, cfg.coordination.speed_diverter_m_s) == (0.39, 0.67)
+    assert not cfg.diverter
+
+
+def test_example_config_loads_and_lists_every_field_with_its_default():
+    cfg = load_config(EXAMPLE)
+    data = tomllib.loads(EXAMPLE.read_text())
+    default = GatewayConfig()
+    for section in ("bus", "addresses", "loop", "buttons", "coordination", "estimator", "safety"):
+        names = {f.name for f in dataclasses.fields(getattr(default, section))}
+        assert set(data[section]) == names, section
+        if section != "bus":
+            assert getattr(cfg, section) == getattr(default, section), section
+    text = EXAMPLE.read_text()
+    for line in text.splitlines():
+        if re.match(r"^[a-z_]+ = ", line):
+            assert "#" in line or line.startswith("speed_mode"), f"uncommented field: {line}"
+
+
+def test_example_mentions_machine_file():
+    assert "machine_file" in EXAMPLE.read_text()
+
+
+@pytest.mark.parametrize("text, field, words", [
+    ("[coordination]\nmax_acel_m_s2 = 1\n", "coordination.max_acel_m_s2", "unknown setting"),
+    ("[cordination]\n", "cordination", "unknown section"),
+    ("[coordination]\nmax_accel_m_s2 = -1\n", "coordination.max_accel_m_s2", "positive"),
+    ("[coordination]\nmax_accel_m_s2 = nan\n", "coordination.max_accel_m_s2", "finite"),
+    ("[coordination]\nmax_accel_m_s2 = inf\n", "coordination.max_accel_m_s2", "finite"),
+    ("[coordination]\nmax_accel_m_s2 = 'fast'\n", "coordination.max_accel_m_s2", "number"),
+    ("[coordination]\nbrake_accel_m_s2 = 2.0\n", "coordination.brake_accel_m_s2", "must not exceed"),
+    ("[coordination]\ndeadband = 0.6\n", "coordination.deadband", "0..0.5"),
+    ("[estimator]\nmax_consecutive_rejections = 2.5\n", "estimator.max_consecutive_rejections", "integer"),
+    ("[estimator]\nmax_consecutive_rejections = 0\n", "estimator.max_consecutive_rejections", "positive"),
+    ("[safety]\njoystick_timeout_s = 0\n", "safety.joystick_timeout_s", "positive"),
+    ("[bus]\nbitrate = 12345\n", "bus.bitrate", "CAN bitrate"),
+    ("[bus]\ninterface = 3\n", "bus.interface", "string"),
+    ("[addresses]\njoystick_sa = 300\n", "addresses.joystick_sa", "0..253"),
+    ("[addresses]\njoystick_sa = 0x30\n", "addresses", "must differ"),
+    ("[buttons]\nenable = 13\n", "buttons.enable", "1..12"),
+    ("[buttons]\nenable = 2\n", "buttons", "own button"),
+    ("[loop]\ncycle_s = 0.5\n", "loop.cycle_s", "0.001..0.1"),
+    ("[loop]\nstatus_period_s = 0.001\n", "loop.status_period_s", "at least the cycle"),
+    ("speed_mode = 'turbo'\n", "speed_mode", "standard, diverter"),
+    ("bus = 3\n", "bus", "table"),
+    ("machine_file = 3\n", "machine_file", "path"),
+])
+def test_bad_fields_name_file_and_field(text, field, words):
+    with pytest.raises(ConfigError) as info:
+        parse_config(tomllib.loads(text), "gw.toml")
+    message = str(info.value)
+    assert message.startswith(f"gw.toml: {field}")
+    assert words in message
+
+
+def test_integrity_threshold_above_max_is_refused():
+    with pytest.raises(ConfigError, match="safety"):
+        parse_config(tomllib.loads("[safety]\nintegrity_fault_threshold = 9\n"), "gw.toml")
+
+
+def test_missing_file_and_bad_toml(tmp_path):
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "absent.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[bus\n")
+    with pytest.raises(ConfigError, match="not valid TOML") as info:
+        load_config(bad)
+    assert str(bad) in str(info.value)
+
+
+def test_relative_machine_file_is_relative_to_the_config(tmp_path):
+    cfg_file = tmp_path / "gw.toml"
+    cfg_file.write_text('machine_file = "m.toml"\n')
+    assert load_config(cfg_file).machine_file == str(tmp_path / "m.toml")

@@ -1,0 +1,184 @@
+"""The coordination pipeline: joystick shaping, each speed cap, rate limits, pump scaling, manual mode."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from gateway import coordinator as co
+from gateway.kinematics import load_machine
+from gateway.kinematics.cylinders import cylinder_lengths, lever_arms_m
+from gateway.kinematics.inverse import solve_position
+from gateway.kinematics.modes import Mode
+from gateway.valve import flow_for_velocity_l_min
+
+M = load_machine()
+Y = M.approach.height_m
+
+
+def pose_at(x: float, y: float = Y, rod_velocity=(0.0, 0.0, 0.0)) -> co.Pose:
+    j = solve_position(M, x, y, strict=True)
+    lengths = cylinder_lengths(M, j.theta1, j.theta2)
+    ext = tuple(float(L - c.retracted_m) for L, c in zip(lengths, M.cylinders))
+    return co.pose_from_rods(M, ext, rod_velocity)
+
+
+def run(coord: co.Coordinator, pose: co.Pose, command: co.Command, cycles: int, diverter=False):
+    state = co.CoordinatorState()
+    outs = []
+    for _ in range(cycles):
+        state, out = coord.coordinated(state, pose, command, 0.01, diverter)
+        outs.append(out)
+    return state, outs
+
+
+def test_pose_from_rods_recovers_the_cgd_position():
+    p = pose_at(5.5)
+    assert p.valid
+    assert p.x_m == pytest.approx(5.5, abs=1e-9)
+    assert p.y_m == pytest.approx(Y, abs=1e-9)
+    assert p.cgd_rad == pytest.approx(M.cgd_attitude_rad, abs=1e-9)
+
+
+@pytest.mark.parametrize("value, expected", [(0.0, 0.0), (0.05, 0.0), (-0.049, 0.0), (1.0, 1.0), (-1.0, -1.0)])
+def test_shape_axis_deadband_and_full_scale(value, expected):
+    assert co.shape_axis(value, 0.05, 0.3) == pytest.approx(expected)
+
+
+def test_shape_axis_expo_is_below_linear_in_the_middle_and_monotonic():
+    mid = co.shape_axis(0.525, 0.05, 0.3)
+    assert mid == pytest.approx(0.7 * 0.5 + 0.3 * 0.125)
+    values = [co.shape_axis(v / 100, 0.05, 0.3) for v in range(0, 101)]
+    assert all(b >= a for a, b in zip(values, values[1:]))
+
+
+def test_stop_speed_is_braking_curve_with_exponential_tail():
+    assert co.stop_speed(0.0, 0.35, 0.12) == 0.0
+    assert co.stop_speed(-0.1, 0.35, 0.12) == 0.0
+    assert co.stop_speed(1.0, 0.35, 0.12) == pytest.approx(math.sqrt(0.7))
+    assert co.stop_speed(0.01, 0.35, 0.12) == pytest.approx(0.01 / 0.12)
+
+
+def test_full_forward_accelerates_without_a_step_and_reaches_the_mode_speed():
+    coord = co.Coordinator(M)
+    cfg = coord.config
+    _, outs = run(coord, pose_at(5.0), co.Command(0.0, 1.0), 200)
+    v = [o.cgd_velocity_m_s[0] for o in outs]
+    dv = [b - a for a, b in zip([0.0] + v, v)]
+    assert max(dv) <= cfg.max_accel_m_s2 * 0.01 + 1e-12
+    assert dv[0] <= cfg.max_jerk_m_s3 * 0.01 * 0.01 + 1e-12
+    assert v[-1] == pytest.approx(0.39, abs=1e-6)
+    assert all(x <= 0.39 + 1e-9 for x in v)
+
+
+def test_diverter_mode_speed_is_067():
+    coord = co.Coordinator(M)
+    _, outs = run(coord, pose_at(5.0), co.Command(0.0, 1.0), 300, diverter=True)
+    assert outs[-1].cgd_velocity_m_s[0] == pytest.approx(0.67, abs=1e-6)
+
+
+def test_reach_cap_is_direction_aware():
+    coord = co.Coordinator(M)
+    near_max = pose_at(7.95)
+    cap_out, _ = coord.reach_cap(near_max, 0.39, 0.0)
+    assert cap_out == pytest.approx(math.sqrt(2 * 0.35 * 0.05))
+    assert coord.reach_cap(pose_at(7.995), 0.39, 0.0)[0] == pytest.approx(0.005 / 0.12, rel=1e-6)
+    cap_back, _ = coord.reach_cap(near_max, -0.39, 0.0)
+    assert cap_back == pytest.approx(0.39)
+    at_max = pose_at(8.0)
+    assert coord.reach_cap(at_max, 0.39, 0.0)[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_coordinated_command_never_moves_beyond_max_reach():
+    coord = co.Coordinator(M)
+    state = co.CoordinatorState(vx_m_s=0.39)
+    state, out = coord.coordinated(state, pose_at(8.0), co.Command(0.0, 1.0), 0.01, False)
+    assert out.cgd_velocity_m_s[0] <= 1e-12
+    assert out.caps["reach"] == pytest.approx(0.0, abs=1e-9)
+    assert all(abs(s) <= 1e-9 for s in out.spool_permille[:2])
+
+
+def test_accel_cap_is_sqrt_of_limit_ratio_near_max_reach_at_067():
+    coord = co.Coordinator(M)
+    pose = pose_at(7.99)
+    steady = co._steady_eval(M, pose, 0.67, 0.0)
+    arm_a = abs(float(steady.cylinders.acceleration_m_s2[1]))
+    assert arm_a > M.limits.rod_accel_limit_m_s2[1]
+    assert coord.accel_cap(steady) == pytest.approx(math.sqrt(M.limits.rod_accel_limit_m_s2[1] / arm_a), rel=1e-6)
+    _, out = coord.coordinated(co.CoordinatorState(), pose, co.Command(0.0, 1.0), 0.01, True)
+    assert out.flags & Mode.ROD_ACCEL
+
+
+def test_accel_cap_inactive_mid_range_at_039():
+    coord = co.Coordinator(M)
+    assert coord.accel_cap(co._steady_eval(M, pose_at(5.0), 0.39, 0.0)) == 1.0
+
+
+def test_stroke_cap_slows_a_rod_moving_into_its_end_stop_only():
+    coord = co.Coordinator(M)
+    pose = pose_at(5.0)
+    ext = list(pose.extension_m)
+    ext[1] = M.cylinders[1].stroke_m - coord.config.stroke_stop_margin_m - 0.005
+    near_end = co.Pose(tuple(ext), pose.rod_velocity_m_s, pose.theta1, pose.theta2, pose.cgd_rad, pose.x_m,
+                       pose.y_m, True)
+    assert coord.stroke_cap(near_end, (0.0, 0.2, 0.0)) == pytest.approx(0.005 / 0.12 / 0.2)
+    assert coord.stroke_cap(near_end, (0.0, -0.2, 0.0)) == 1.0
+
+
+def test_pump_scaling_keeps_the_rod_velocity_ratio():
+    coord = co.Coordinator(M)
+    rods = (0.24, -0.30, 0.20)
+    spools, scaled, scale = coord._to_spools(rods, False)
+    total = sum(abs(flow_for_velocity_l_min(c, v)) for c, v in zip(M.cylinders, scaled))
+    assert scale < 1.0
+    assert total == pytest.approx(M.hydraulics.pump_flow_l_min, rel=1e-9)
+    for a, b in zip(rods, scaled):
+        assert b / a == pytest.approx(scale)
+    assert spools[0] > 0 and spools[1] < 0 and spools[2] > 0
+
+
+def test_path_hold_pushes_back_toward_the_latched_line():
+    coord = co.Coordinator(M)
+    state = co.CoordinatorState(vx_m_s=0.39, line_y_m=Y)
+    low = pose_at(6.0, Y - 0.02)
+    _, out = coord.coordinated(state, low, co.Command(0.0, 1.0), 0.01, False)
+    assert out.cgd_velocity_m_s[1] == pytest.approx(coord.config.path_hold_gain_1_s * 0.02, rel=1e-6)
+
+
+def test_vertical_command_releases_the_line():
+    coord = co.Coordinator(M)
+    state = co.CoordinatorState(vx_m_s=0.2, line_y_m=Y)
+    state, _ = coord.coordinated(state, pose_at(6.0), co.Command(1.0, 1.0), 0.01, False)
+    assert state.line_y_m is None
+
+
+def test_stand_holds_the_cgd_attitude_in_coordinated_motion():
+    coord = co.Coordinator(M)
+    pose = pose_at(6.0)
+    _, out = coord.coordinated(co.CoordinatorState(vx_m_s=0.39), pose, co.Command(0.0, 1.0), 0.01, False)
+    levers = lever_arms_m(M, pose.theta1, pose.theta2, pose.cgd_rad)
+    w1 = out.rod_velocity_m_s[0] / float(levers[0])
+    w2 = w1 + out.rod_velocity_m_s[1] / float(levers[1])
+    w_cgd = w2 + out.rod_velocity_m_s[2] / float(levers[2])
+    assert abs(w_cgd) < 1e-9
+    assert abs(w2) > 0.01
+
+
+def test_manual_mode_maps_one_axis_per_section():
+    coord = co.Coordinator(M)
+    out = coord.manual(pose_at(5.0), co.Command(0.0, 1.0), False)
+    assert out.rod_velocity_m_s[0] == pytest.approx(coord.config.manual_max_rod_speed_m_s)
+    assert out.rod_velocity_m_s[1:] == (0.0, 0.0)
+    out = coord.manual(pose_at(5.0), co.Command(0.0, 0.0, stand=-1.0), False)
+    assert out.rod_velocity_m_s[2] == pytest.approx(-coord.config.manual_max_rod_speed_m_s)
+
+
+def test_manual_mode_is_capped_at_max_reach():
+    coord = co.Coordinator(M)
+    pose = pose_at(8.0)
+    levers = lever_arms_m(M, pose.theta1, pose.theta2)
+    outward_arm = -1.0 if float(levers[1]) < 0 else 1.0
+    out = coord.manual(pose, co.Command(outward_arm, 0.0), False)
+    assert out.cgd_velocity_m_s[0] <= 1e-9
+    assert out.flags & Mode.MAX_REACH
