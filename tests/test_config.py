@@ -36,7 +36,7 @@ def test_example_config_loads_and_lists_every_field_with_its_default():
     text = EXAMPLE.read_text()
     for line in text.splitlines():
         if re.match(r"^[a-z_]+ = ", line):
-            assert "#" in line or line.startswith("speed_mode"), f"uncommented field: {line}"
+            assert "#" in line, f"uncommented field: {line}"
 
 
 def test_example_mentions_machine_file():
