@@ -175,15 +175,17 @@ def _number(table: dict[str, Any], key: str, where: str, source: str, *, positiv
     return value
 
 
-def _table(data: dict[str, Any], key: str, source: str, *, required: bool = True) -> dict[str, Any]:
-    """Read a sub-table, raising ConfigError when it is missing or not a table."""
+def _table(data: dict[str, Any], key: str, source: str, *, required: bool = True,
+           where: str = "") -> dict[str, Any]:
+    """Read a sub-table, raising ConfigError (naming the dotted field) when it is missing or not a table."""
+    dotted = f"{where}.{key}" if where else key
     if key not in data:
         if required:
-            raise ConfigError(source, key, "missing section")
+            raise ConfigError(source, dotted, "missing section")
         return {}
     value = data[key]
     if not isinstance(value, dict):
-        raise ConfigError(source, key, "must be a table (a [section])")
+        raise ConfigError(source, dotted, "must be a table (a [section])")
     return value
 
 
@@ -223,8 +225,7 @@ def parse_machine(data: dict[str, Any], source: str) -> Machine:
         raise ConfigError(source, "approach.max_reach_m",
                           f"must exceed approach.min_reach_m ({approach.min_reach_m:g} m), got {approach.max_reach_m:g}")
     cyl_t = _table(data, "cylinders", source)
-    cylinders = tuple(_cylinder(n, _table(cyl_t, n, source) if n in cyl_t else _missing(source, n), source)
-                      for n in CYLINDER_NAMES)
+    cylinders = tuple(_cylinder(n, _table(cyl_t, n, source, where="cylinders"), source) for n in CYLINDER_NAMES)
     hyd_t = _table(data, "hydraulics", source, required=False)
     hydraulics = Hydraulics(
         pump_flow_l_min=_number(hyd_t, "pump_flow_l_min", "hydraulics", source, default=260.0),
@@ -234,6 +235,12 @@ def parse_machine(data: dict[str, Any], source: str) -> Machine:
         valve_deadband_permille=_number(hyd_t, "valve_deadband_permille", "hydraulics", source,
                                         positive=False, default=80.0),
     )
+    if not 0.0 <= hydraulics.valve_deadband_permille < 1000.0:
+        raise ConfigError(source, "hydraulics.valve_deadband_permille",
+                          f"must be in 0..1000, got {hydraulics.valve_deadband_permille:g}")
+    if hydraulics.diverter_flow_l_min < 0.0:
+        raise ConfigError(source, "hydraulics.diverter_flow_l_min",
+                          f"must be zero or positive, got {hydraulics.diverter_flow_l_min:g}")
     modes_t = _table(data, "modes", source, required=False)
     limits = ModeLimits(
         rod_accel_limit_m_s2=_per_cylinder(modes_t, "rod_accel_limit_m_s2", source, 0.05),
@@ -251,10 +258,6 @@ def parse_machine(data: dict[str, Any], source: str) -> Machine:
     machine = Machine(name, source, boom, arm, attitude, cylinders, approach, hydraulics, limits)  # type: ignore[arg-type]
     object.__setattr__(machine, "branch", _check_coverage(machine))
     return machine
-
-
-def _missing(source: str, name: str) -> dict[str, Any]:
-    raise ConfigError(source, f"cylinders.{name}", "missing section")
 
 
 def _per_cylinder(table: dict[str, Any], key: str, source: str, default: float) -> tuple[float, float, float]:

@@ -65,10 +65,11 @@ def condition_number(machine: Machine, theta1: Any, theta2: Any) -> Any:
     """2-norm condition number of the CGD-velocity Jacobian [L1 n1, L2 n2]; huge (1e12) at a singular pose.
 
     For a 2x2 Jacobian J, J^T J has trace L1^2 + L2^2 and determinant (L1 L2 sin q2)^2, which gives the
-    singular values in closed form.
+    singular values in closed form; the small one as det/big avoids cancellation near the singularity.
     """
     l1, l2 = machine.boom_length_m, machine.arm_length_m
     half_trace = 0.5 * (l1 * l1 + l2 * l2)
     det = l1 * l2 * abs(np.sin(theta2 - theta1))
-    root = np.sqrt(np.maximum(half_trace * half_trace - det * det, 0.0))
-    return np.sqrt((half_trace + root) / np.maximum(half_trace - root, half_trace * 1e-24))
+    big = half_trace + np.sqrt(np.maximum(half_trace * half_trace - det * det, 0.0))
+    small = det * det / big
+    return np.sqrt(big / np.maximum(small, half_trace * 1e-24))

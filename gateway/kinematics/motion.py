@@ -156,6 +156,7 @@ def sample_times(duration_s: float, samples: int | None = None, dt_s: float | No
     """Evenly spaced times over [0, duration]: a count of samples or a step (default 1001 samples)."""
     if samples is not None and dt_s is not None:
         raise ValueError("give a number of samples or a time step, not both")
+    _positive(duration_s, "duration")
     if dt_s is not None:
         _positive(dt_s, "time step")
         n = int(math.floor(duration_s / dt_s + 1e-9)) + 1
