@@ -1,0 +1,168 @@
+"""python -m sim: run the simulated LP-19 machine in real time on a python-can bus.
+
+The thin shell around SimNode: the only place with a bus and a clock. A fixed step on time.monotonic();
+frames received between steps go into the next step. One status line a second to stderr, a JSON summary
+on stdout at the end. Exit 0 at the end (or on SIGTERM), 2 for bad arguments, 1 when the bus cannot be used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from typing import Sequence
+
+import can
+import numpy as np
+
+from gateway.codec import VALVE_MESSAGES, GatewayDatabase
+
+from .faults import FaultSpec, parse_fault
+from .node import STATUS_MESSAGE, SimNode
+from .scenarios import SCENARIOS, build_node
+
+ID_MATCH_MASK = 0x1FFFFF00
+MAX_RX_PER_STEP = 500
+"""A flooded bus cannot hold a step back for ever: past its tick, at most this many frames are read."""
+LATE_STEPS_RESYNC = 20
+"""When the loop falls this many steps behind (a stalled process), it skips ahead instead of catching up."""
+
+
+def _positive(kind: type, name: str):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be positive, got {text!r}")
+        return value
+    return parse
+
+
+def _fault(text: str) -> FaultSpec:
+    try:
+        return parse_fault(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line."""
+    p = argparse.ArgumentParser(
+        prog="python -m sim",
+        description="Simulated LP-19 machine on a CAN bus: valve controller, cylinders, position sensors "
+                    "(10 ms) and a scripted operator on the BJM1 joystick (20 ms).")
+    p.add_argument("--interface", default="virtual", help="python-can interface (virtual, socketcan, ...)")
+    p.add_argument("--channel", default="vcan0", help="python-can channel (default vcan0)")
+    p.add_argument("--bitrate", type=_positive(int, "--bitrate"), default=250000, help="bit/s (default 250000)")
+    p.add_argument("--scenario", choices=SCENARIOS, default="approach", help="what the operator does")
+    p.add_argument("--duration", type=_positive(float, "--duration"), default=40.0, help="run time in s (40)")
+    p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND:TARGET:T0:T1[:k=v,..]",
+                   help="inject a fault, e.g. drop:boom:5:5.5, delay:joystick:3:4:delay_s=0.08 (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed (0)")
+    p.add_argument("--start-reach", type=_positive(float, "--start-reach"), default=3.8,
+                   help="initial CGD reach on the approach line, m (3.8)")
+    p.add_argument("--step-ms", type=_positive(float, "--step-ms"), default=1.0, help="loop step, ms (1.0)")
+    p.add_argument("--nominal-valves", action="store_true", help="valves exactly as the gateway's model")
+    p.add_argument("--trace", metavar="PATH.npz", help="save the trace (10 ms rows) to this file at the end")
+    return p
+
+
+def _status_line(node: SimNode, now_s: float, late_steps: int) -> str:
+    p = node.pose
+    gw = "-" if node.gateway is None else f"{node.gateway.state.name}/{node.gateway.mode.name}"
+    rejected = sum(node.valves.rejected.values())
+    return (f"sim t={now_s:6.2f}s op={node.operator_state.phase:<12} cgd=({p.cgd_x_m:6.3f},{p.cgd_y_m:6.3f}) m "
+            f"spool={node.spools} gw={gw} rx={node.stats.frames_received} tx={node.stats.frames_sent} "
+            f"valve_timeouts={sum(node.valves.timeouts)} rejected={rejected} late={late_steps}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Build the node, open the bus, run the real-time loop, report."""
+    db = GatewayDatabase()
+    try:
+        node = build_node(args.scenario, start_reach_m=args.start_reach, faults=args.fault, seed=args.seed,
+                          nominal_valves=args.nominal_valves, db=db, trace_period_s=0.01)
+    except ValueError as exc:
+        print(f"python -m sim: error: {exc}", file=sys.stderr)
+        return 2
+    filters = [{"can_id": db.ids[name] & ID_MATCH_MASK, "can_mask": ID_MATCH_MASK, "extended": True}
+               for name in (*VALVE_MESSAGES, STATUS_MESSAGE)]
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate,
+                      ignore_config=True, can_filters=filters)
+    except NotImplementedError as exc:
+        print(f"python -m sim: error: interface {args.interface!r}: {exc}", file=sys.stderr)
+        return 2
+    except (can.CanError, OSError, ValueError) as exc:
+        print(f"python -m sim: error: cannot open {args.interface} channel {args.channel}: {exc}", file=sys.stderr)
+        return 1
+    stop = {"flag": False}
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
+    step_s = args.step_ms / 1000.0
+    send_errors = late_steps = 0
+    try:
+        t0 = time.monotonic()
+        k = 0
+        next_status_s = 1.0
+        received: list[tuple[int, bytes]] = []
+        while not stop["flag"]:
+            tick = t0 + k * step_s
+            while True:
+                remaining = tick - time.monotonic()
+                msg = bus.recv(timeout=max(remaining, 0.0))
+                if msg is not None:
+                    if msg.is_extended_id and not msg.is_error_frame and not msg.is_remote_frame:
+                        received.append((msg.arbitration_id, bytes(msg.data)))
+                    if remaining > 0.0 or len(received) < MAX_RX_PER_STEP:
+                        continue
+                if remaining <= 0.0:
+                    break
+            now_s = time.monotonic() - t0
+            if now_s > args.duration:
+                break
+            for frame in node.step(now_s, received):
+                try:
+                    bus.send(frame.to_message())
+                except can.CanError:
+                    send_errors += 1
+            received = []
+            if now_s >= next_status_s:
+                print(_status_line(node, now_s, late_steps), file=sys.stderr, flush=True)
+                next_status_s += 1.0
+            k += 1
+            behind = (time.monotonic() - t0) / step_s - k
+            if behind > LATE_STEPS_RESYNC:
+                late_steps += int(behind)
+                k += int(behind)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        bus.shutdown()
+    summary = node.summary()
+    summary.update(send_errors=send_errors, late_steps=late_steps, scenario=args.scenario)
+    print(json.dumps(summary, default=_plain))
+    if args.trace:
+        np.savez_compressed(args.trace, **node.trace.arrays())
+    return 0
+
+
+def _plain(value):
+    """JSON for the summary's tuples of numpy floats and enums."""
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return str(value)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse arguments (exit 2 on bad ones) and run."""
+    return run(parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,366 @@
+"""Scripted operators: what a person does with the joystick, as pure step functions of time and observed pose.
+
+Each operator is a frozen dataclass of parameters with ``start() -> state`` and
+``step(state, t_s, pose, gateway) -> (state, JoystickCommand)``; ``Scripted`` wraps one with its state for
+callers that want ``command(t, pose)``. Joystick axes (BJM1): Y forward +, X right +. Coordinated mode:
+Y moves the CGD toward the tree (+x), X moves it up (+y). Manual mode: Y drives the boom valve (+ extend),
+X the arm valve (+ extend), the stand buttons the stand valve. The gateway toggles the mode on a
+mode-button press while it is READY (joystick at neutral, enable released).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping, Protocol
+
+from gateway.codec import ActiveMode, GatewayState
+from gateway.kinematics.cylinders import lever_arms_m
+from gateway.kinematics.geometry import Machine
+
+from .machine import Pose
+
+
+@dataclass(frozen=True)
+class ButtonMap:
+    """Which BJM1 button does what (J1939 numbering 1..12)."""
+
+    enable: int = 1
+    """Dead-man: held pressed while moving."""
+    mode_toggle: int = 2
+    """A press toggles coordinated / manual mode."""
+    stand_extend: int = 3
+    stand_retract: int = 4
+
+
+@dataclass(frozen=True)
+class JoystickCommand:
+    """One joystick reading: axes in -1..1 and the buttons that are pressed ({n: 1}; missing = released)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    buttons: Mapping[int, int] = field(default_factory=dict)
+
+    def pressed(self, n: int) -> bool:
+        """True if button n is pressed."""
+        return self.buttons.get(n, 0) == 1
+
+    @property
+    def neutral(self) -> bool:
+        """Both axes at rest."""
+        return self.x == 0.0 and self.y == 0.0
+
+
+@dataclass(frozen=True)
+class GatewayView:
+    """What the operator sees of the gateway on the cab display (from GatewayStatus)."""
+
+    state: GatewayState
+    mode: ActiveMode
+    cgd_x_m: float | None = None
+    cgd_y_m: float | None = None
+
+
+@dataclass(frozen=True)
+class OperatorState:
+    """Common memory of a scripted operator: its phase, when each phase began, and timed marks."""
+
+    phase: str
+    phase_times: tuple[tuple[str, float], ...] = ()
+    marks: tuple[tuple[str, float], ...] = ()
+    phase_start_s: float = 0.0
+    last_t_s: float | None = None
+    anchor: tuple[float, float, float] | None = None
+    """(t, x, y) where the CGD last moved by more than the stop distance: the stop detector."""
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+class Operator(Protocol):
+    """A scripted operator: pure step from (state, time, observed pose, gateway display) to a command."""
+
+    def start(self) -> OperatorState: ...
+
+    def step(self, state: OperatorState, t_s: float, pose: Pose,
+             gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]: ...
+
+
+def _enter(state: OperatorState, phase: str, t_s: float) -> OperatorState:
+    return replace(state, phase=phase, phase_start_s=t_s, phase_times=state.phase_times + ((phase, t_s),))
+
+
+def _mark(state: OperatorState, name: str, t_s: float) -> OperatorState:
+    if any(n == name for n, _ in state.marks):
+        return state
+    return replace(state, marks=state.marks + ((name, t_s),))
+
+
+def mark_time(state: OperatorState, name: str) -> float | None:
+    """Time of a mark or of a phase's start (first occurrence), None if it has not happened."""
+    for n, t in state.marks + state.phase_times:
+        if n == name:
+            return t
+    return None
+
+
+def _track_stop(state: OperatorState, t_s: float, pose: Pose, distance_m: float) -> OperatorState:
+    """Move the stop detector's anchor whenever the CGD has moved more than distance_m from it."""
+    a = state.anchor
+    if a is None or math.hypot(pose.cgd_x_m - a[1], pose.cgd_y_m - a[2]) > distance_m:
+        return replace(state, anchor=(t_s, pose.cgd_x_m, pose.cgd_y_m))
+    return state
+
+
+def _stopped_for(state: OperatorState, t_s: float) -> float:
+    """How long the CGD has stayed within the stop distance (s)."""
+    return 0.0 if state.anchor is None else t_s - state.anchor[0]
+
+
+def _ready(gateway: GatewayView | None) -> bool:
+    """No display seen (no gateway) counts as ready; otherwise the gateway must show READY."""
+    return gateway is None or gateway.state == GatewayState.READY
+
+
+@dataclass(frozen=True)
+class IdleOperator:
+    """Hands off: joystick at neutral, no buttons."""
+
+    def start(self) -> OperatorState:
+        return OperatorState("idle", (("idle", 0.0),))
+
+    def step(self, state: OperatorState, t_s: float, pose: Pose,
+             gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
+        return replace(state, last_t_s=t_s), JoystickCommand()
+
+
+@dataclass(frozen=True)
+class ApproachOperator:
+    """Coordinated approach: neutral, enable (held), Y full forward to max reach, hold, Y back, release.
+
+    Phases: neutral, enable, forward, hold, back, release, done. Marks: left_start (CGD moved 10 mm),
+    at_max_reach (within arrive_tol_m of max_reach_m), stopped_forward, back_at_start; the bench measures
+    the approach time from them.
+    """
+
+    deflection: float = 1.0
+    max_reach_m: float = 8.0
+    return_x_m: float = 3.8
+    neutral_s: float = 0.3
+    enable_settle_s: float = 0.2
+    hold_s: float = 0.5
+    release_s: float = 0.3
+    near_reach_m: float = 0.5
+    """Stopping closer than this to max reach ends the forward push."""
+    arrive_tol_m: float = 0.02
+    return_tol_m: float = 0.05
+    stop_distance_m: float = 0.005
+    stop_window_s: float = 0.3
+    forward_timeout_s: float = 40.0
+    back_timeout_s: float = 40.0
+    neutral_timeout_s: float = 5.0
+    """Press enable after this long at neutral even if the gateway never shows READY."""
+    buttons: ButtonMap = ButtonMap()
+
+    def start(self) -> OperatorState:
+        return OperatorState("neutral", (("neutral", 0.0),))
+
+    def step(self, state: OperatorState, t_s: float, pose: Pose,
+             gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
+        s = _track_stop(replace(state, last_t_s=t_s), t_s, pose, self.stop_distance_m)
+        in_phase = t_s - s.phase_start_s
+        x = pose.cgd_x_m
+        if s.phase == "neutral" and in_phase >= self.neutral_s and (
+                _ready(gateway) or in_phase >= self.neutral_timeout_s):
+            s = _enter(s, "enable", t_s)
+        elif s.phase == "enable" and in_phase >= self.enable_settle_s:
+            s = replace(_enter(s, "forward", t_s), extra={"x0": x})
+        elif s.phase == "forward":
+            if x > s.extra["x0"] + 0.01:
+                s = _mark(s, "left_start", t_s)
+            if x >= self.max_reach_m - self.arrive_tol_m:
+                s = _mark(s, "at_max_reach", t_s)
+            stopped = _stopped_for(s, t_s) >= self.stop_window_s and x >= self.max_reach_m - self.near_reach_m
+            if stopped or in_phase >= self.forward_timeout_s:
+                s = _enter(_mark(s, "stopped_forward", t_s), "hold", t_s)
+        elif s.phase == "hold" and in_phase >= self.hold_s:
+            s = replace(_enter(s, "back", t_s), anchor=(t_s, pose.cgd_x_m, pose.cgd_y_m))
+        elif s.phase == "back":
+            home = x <= self.return_x_m + self.return_tol_m
+            stopped = _stopped_for(s, t_s) >= self.stop_window_s and x < self.max_reach_m - self.near_reach_m
+            if home:
+                s = _mark(s, "back_at_start", t_s)
+            if home or stopped or in_phase >= self.back_timeout_s:
+                s = _enter(s, "release", t_s)
+        elif s.phase == "release" and in_phase >= self.release_s:
+            s = _enter(s, "done", t_s)
+        enable = {self.buttons.enable: 1} if s.phase in ("enable", "forward", "hold", "back", "release") else {}
+        y = {"forward": self.deflection, "back": -self.deflection}.get(s.phase, 0.0)
+        return s, JoystickCommand(0.0, y, enable)
+
+
+def cgd_per_rod(machine: Machine, pose: Pose) -> tuple[tuple[float, float], tuple[float, float], float]:
+    """CGD motion per metre of rod, each cylinder alone: (dx, dy) for boom and arm, d(attitude) for the stand.
+
+    From the lever arms dL/dq of the kinematic layer: the boom rotates A about O1, the arm A about B, the
+    stand turns the CGD frame.
+    """
+    lb, la, ls = lever_arms_m(machine, pose.theta1_rad, pose.theta2_rad, pose.cgd_attitude_rad)
+    ax, ay, bx, by = pose.cgd_x_m, pose.cgd_y_m, pose.elbow_x_m, pose.elbow_y_m
+    boom = (-ay / float(lb), ax / float(lb))
+    arm = (-(ay - by) / float(la), (ax - bx) / float(la))
+    return boom, arm, 1.0 / float(ls)
+
+
+def _sign(v: float) -> float:
+    return 1.0 if v > 0.0 else -1.0 if v < 0.0 else 0.0
+
+
+def _slew(current: float, target: float, max_step: float) -> float:
+    return current + min(max(target - current, -max_step), max_step)
+
+
+@dataclass(frozen=True)
+class ManualLeverOperator:
+    """Baseline: a person reaching out to target_x_m in manual mode, one valve lever at a time (or roughly both).
+
+    Switches the gateway to manual (mode button at neutral, enable released), presses enable, then works the
+    arm lever toward the tree and the boom lever in bursts whenever the height they see (reaction_s old)
+    leaves the tolerance band; the stand buttons correct the CGD's attitude the same way. Lever directions
+    come from the kinematics at the observed pose (cgd_per_rod), so the operator adapts along the way.
+    Phases: neutral, mode, mode_release, enable, work, arrived, done.
+    """
+
+    machine: Machine
+    target_x_m: float = 8.0
+    height_m: float | None = None
+    """Height to hold; None holds the height at the start of work."""
+    tolerance_m: float = 0.15
+    settle_m: float = 0.05
+    reaction_s: float = 0.3
+    reach_lever: float = 0.4
+    slow_lever: float = 0.2
+    slow_zone_m: float = 0.8
+    burst_lever: float = 0.2
+    arm_during_burst: float = 0.3
+    """Arm lever kept during a boom burst, as a fraction: 0 = strictly one lever at a time."""
+    lever_rate_per_s: float = 4.0
+    attitude_tol_rad: float = math.radians(8.0)
+    attitude_settle_rad: float = math.radians(2.0)
+    correct_attitude: bool = True
+    arrive_tol_m: float = 0.1
+    neutral_s: float = 0.3
+    press_s: float = 0.15
+    mode_confirm_s: float = 0.4
+    """Wait after the mode press before checking the display: GatewayStatus comes every 100 ms."""
+    enable_settle_s: float = 0.2
+    hold_s: float = 0.5
+    mode_tries: int = 3
+    work_timeout_s: float = 120.0
+    buttons: ButtonMap = ButtonMap()
+
+    def start(self) -> OperatorState:
+        return OperatorState("neutral", (("neutral", 0.0),),
+                             extra={"history": (), "lever": (0.0, 0.0), "burst": False, "stand": 0, "tries": 0})
+
+    def _observed(self, history: tuple[tuple[float, Pose], ...], t_s: float, pose: Pose
+                  ) -> tuple[tuple[tuple[float, Pose], ...], Pose]:
+        """Remember pose, forget what is older than needed, return the one the person reacts to now."""
+        history = history + ((t_s, pose),)
+        cutoff = t_s - self.reaction_s
+        while len(history) > 1 and history[1][0] <= cutoff:
+            history = history[1:]
+        return history, history[0][1]
+
+    def step(self, state: OperatorState, t_s: float, pose: Pose,
+             gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
+        dt_s = 0.0 if state.last_t_s is None else max(t_s - state.last_t_s, 0.0)
+        s = replace(state, last_t_s=t_s)
+        extra = dict(s.extra)
+        history, seen = self._observed(extra["history"], t_s, pose)
+        extra["history"] = history
+        in_phase = t_s - s.phase_start_s
+        b = self.buttons
+        if s.phase == "neutral" and in_phase >= self.neutral_s and _ready(gateway):
+            s = _enter(s, "mode", t_s)
+            extra["tries"] += 1
+        elif s.phase == "mode" and in_phase >= self.press_s:
+            s = _enter(s, "mode_release", t_s)
+        elif s.phase == "mode_release" and in_phase >= self.mode_confirm_s:
+            if gateway is not None and gateway.mode != ActiveMode.MANUAL and extra["tries"] < self.mode_tries:
+                s = _enter(s, "neutral", t_s)
+            else:
+                s = _enter(s, "enable", t_s)
+        elif s.phase == "enable" and in_phase >= self.enable_settle_s:
+            s = _enter(s, "work", t_s)
+            if self.height_m is None:
+                extra["height"] = pose.cgd_y_m
+        elif s.phase == "work" and (seen.cgd_x_m >= self.target_x_m - self.arrive_tol_m
+                                    or in_phase >= self.work_timeout_s):
+            s = _enter(s, "arrived", t_s)
+        elif s.phase == "arrived" and in_phase >= self.hold_s:
+            s = _enter(s, "done", t_s)
+
+        arm_target, boom_target, stand = 0.0, 0.0, 0
+        if s.phase == "work":
+            arm_target, boom_target, stand, extra["burst"] = self._levers(seen, extra)
+            extra["stand"] = stand
+        step_max = self.lever_rate_per_s * dt_s
+        arm, boom = extra["lever"]
+        arm, boom = _slew(arm, arm_target, step_max), _slew(boom, boom_target, step_max)
+        if s.phase != "work":
+            arm, boom = 0.0, 0.0
+        extra["lever"] = (arm, boom)
+        pressed: dict[int, int] = {}
+        if s.phase == "mode":
+            pressed[b.mode_toggle] = 1
+        if s.phase in ("enable", "work", "arrived"):
+            pressed[b.enable] = 1
+        if stand > 0:
+            pressed[b.stand_extend] = 1
+        elif stand < 0:
+            pressed[b.stand_retract] = 1
+        return replace(s, extra=extra), JoystickCommand(arm, boom, pressed)
+
+    def _levers(self, seen: Pose, extra: dict[str, Any]) -> tuple[float, float, int, bool]:
+        """Lever targets (arm = X, boom = Y), stand button (+1 extend, -1 retract) and whether a boom burst runs."""
+        height = self.height_m if self.height_m is not None else extra["height"]
+        boom_j, arm_j, stand_j = cgd_per_rod(self.machine, seen)
+        ex = self.target_x_m - seen.cgd_x_m
+        ey = height - seen.cgd_y_m
+        burst = abs(ey) > self.tolerance_m or (extra["burst"] and abs(ey) > self.settle_m)
+        boom = 0.0
+        if burst:
+            boom = _sign(ey) * _sign(boom_j[1]) * min(1.0, self.burst_lever * abs(ey) / self.tolerance_m)
+        arm = _sign(ex) * _sign(arm_j[0]) * (self.reach_lever if ex > self.slow_zone_m else self.slow_lever)
+        if burst:
+            arm *= self.arm_during_burst
+        stand = 0
+        if self.correct_attitude:
+            e_att = self.machine.cgd_attitude_rad - seen.cgd_attitude_rad
+            if abs(e_att) > self.attitude_tol_rad or (extra["stand"] != 0 and abs(e_att) > self.attitude_settle_rad):
+                stand = int(_sign(e_att * stand_j))
+        return arm, boom, stand, burst
+
+
+class Scripted:
+    """An operator together with its state, for callers that want ``command(t, pose)``."""
+
+    def __init__(self, operator: Operator) -> None:
+        self.operator = operator
+        self.state = operator.start()
+
+    def command(self, t_s: float, pose: Pose, gateway: GatewayView | None = None) -> JoystickCommand:
+        """Advance the operator to t_s and return what the joystick shows."""
+        self.state, cmd = self.operator.step(self.state, t_s, pose, gateway)
+        return cmd
+
+    @property
+    def phase(self) -> str:
+        """The phase the operator is in."""
+        return self.state.phase
+
+
+def manual_spools(cmd: JoystickCommand, buttons: ButtonMap = ButtonMap(),
+                  stand_spool_permille: float = 600.0) -> tuple[float, float, float]:
+    """Open-loop stand-in for the gateway's manual mode: spool = lever x 1000 (boom = Y, arm = X), stand buttons."""
+    stand = stand_spool_permille * (int(cmd.pressed(buttons.stand_extend)) - int(cmd.pressed(buttons.stand_retract)))
+    return cmd.y * 1000.0, cmd.x * 1000.0, stand
