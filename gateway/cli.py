@@ -1,0 +1,204 @@
+"""The `gateway` command line: argparse subcommands over pure cores; bad input is one stderr line and exit 2.
+
+A subcommand is an `add_<name>_parser(subparsers)` that registers its options, plus a handler in COMMANDS
+taking the parsed namespace and returning the exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from . import analyze as an
+from .errors import InputError, WorkspaceError
+from .kinematics import load_machine
+from .kinematics.motion import PROFILES
+
+EXIT_USAGE = 2
+
+
+class UsageError(ValueError):
+    """Arguments that parse but do not make sense together (from >= to, a missing --accel, ...)."""
+
+
+def _finite(text: str) -> float:
+    """argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    value = _finite(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return value
+
+
+def _samples(text: str) -> int:
+    """argparse type: a sample count in [2, MAX_SAMPLES]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not 2 <= value <= an.MAX_SAMPLES:
+        raise argparse.ArgumentTypeError(f"must be between 2 and {an.MAX_SAMPLES}, got {value}")
+    return value
+
+
+def _point(text: str) -> tuple[float, float]:
+    """argparse type: 'X,Y' in metres."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"must be X,Y in metres, got {text!r}")
+    return _finite(parts[0]), _finite(parts[1])
+
+
+def add_analyze_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway analyze`: offline evaluation of a CGD approach (summary, CSV, plot)."""
+    p = subparsers.add_parser(
+        "analyze", help="evaluate a CGD approach offline: summary, CSV, plot",
+        description="Evaluate the kinematic layer along a straight CGD path (default: the machine file's "
+                    "approach line from its minimum to its maximum reach) and summarise rod velocities, "
+                    "accelerations, flows and flagged sections.")
+    p.add_argument("--speed", type=_positive, default=an.DEFAULT_SPEED_M_S, metavar="M_S",
+                   help="CGD speed V_A, m/s (default %(default)s)")
+    p.add_argument("--from", dest="from_m", type=_finite, metavar="M",
+                   help="start reach x, m (default: the machine's min reach)")
+    p.add_argument("--to", dest="to_m", type=_finite, metavar="M",
+                   help="end reach x, m (default: the machine's max reach)")
+    p.add_argument("--height", dest="height_m", type=_finite, metavar="M",
+                   help="height y of the approach line, m (default: the machine file's)")
+    p.add_argument("--from-xy", dest="from_xy", type=_point, metavar="X,Y",
+                   help="start point of a straight path in any direction, m (with --to-xy)")
+    p.add_argument("--to-xy", dest="to_xy", type=_point, metavar="X,Y", help="end point of that path, m")
+    p.add_argument("--profile", choices=PROFILES, default="steady",
+                   help="motion law along the path (default %(default)s)")
+    p.add_argument("--accel", dest="accel_m_s2", type=_positive, metavar="M_S2",
+                   help="CGD acceleration limit, m/s^2 (trapezoid, scurve)")
+    p.add_argument("--jerk", dest="jerk_m_s3", type=_positive, metavar="M_S3", help="CGD jerk limit, m/s^3 (scurve)")
+    step = p.add_mutually_exclusive_group()
+    step.add_argument("--samples", type=_samples, metavar="N", help=f"number of samples (default {an.DEFAULT_SAMPLES})")
+    step.add_argument("--dt", dest="dt_s", type=_positive, metavar="S", help="time step, s")
+    p.add_argument("--geometry", metavar="FILE", help="machine file (TOML; default: the packaged LP-19)")
+    p.add_argument("--csv", metavar="PATH", help="write one row per sample (SI units) to this CSV file")
+    p.add_argument("--plot", metavar="PATH.png", help="write rod velocity/acceleration curves to this PNG")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON (and nothing else) on stdout")
+    p.add_argument("--diverter", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"add the diverter's flow to the pump (default: on above {an.DIVERTER_SPEED_M_S} m/s)")
+    return p
+
+
+def analyze_request(args: argparse.Namespace, machine: Any) -> an.Request:
+    """Check the options against each other and the machine, and build the analysis request."""
+    common = dict(speed_m_s=args.speed, profile=args.profile, accel_m_s2=args.accel_m_s2,
+                  jerk_m_s3=args.jerk_m_s3, samples=args.samples, dt_s=args.dt_s, diverter=args.diverter)
+    if args.profile in ("trapezoid", "scurve") and args.accel_m_s2 is None:
+        raise UsageError(f"--profile {args.profile} needs --accel (the CGD acceleration, m/s^2)")
+    if args.profile == "scurve" and args.jerk_m_s3 is None:
+        raise UsageError("--profile scurve needs --jerk (the CGD jerk, m/s^3)")
+    if args.profile == "steady" and args.accel_m_s2 is not None:
+        raise UsageError("--accel has no effect with --profile steady (use trapezoid or scurve)")
+    if args.profile != "scurve" and args.jerk_m_s3 is not None:
+        raise UsageError(f"--jerk has no effect with --profile {args.profile} (use scurve)")
+    if (args.from_xy is None) != (args.to_xy is None):
+        raise UsageError("--from-xy and --to-xy must be given together")
+    if args.from_xy is not None:
+        if any(v is not None for v in (args.from_m, args.to_m, args.height_m)):
+            raise UsageError("--from-xy/--to-xy cannot be combined with --from, --to or --height")
+        if math.hypot(args.to_xy[0] - args.from_xy[0], args.to_xy[1] - args.from_xy[1]) < 1e-9:
+            raise UsageError(f"--from-xy and --to-xy are the same point {args.from_xy}: the path has no length")
+        return an.Request(start_m=args.from_xy, end_m=args.to_xy, **common)
+    req = an.approach_request(machine, from_m=args.from_m, to_m=args.to_m, height_m=args.height_m, **common)
+    if req.start_m[0] >= req.end_m[0]:
+        raise UsageError(f"--from ({req.start_m[0]:g} m) must be less than --to ({req.end_m[0]:g} m); "
+                         "for a retracting path use --from-xy/--to-xy")
+    return req
+
+
+def _check_output(option: str, path: str | None, suffix: str | None = None) -> None:
+    """Fail before the computation if an output path cannot be written."""
+    if path is None:
+        return
+    p = Path(path)
+    if suffix is not None and p.suffix.lower() != suffix:
+        raise UsageError(f"{option} {path}: the file name must end in {suffix}")
+    if p.is_dir():
+        raise UsageError(f"{option} {path}: is a directory")
+    if not p.parent.is_dir():
+        raise UsageError(f"{option} {path}: no such directory {str(p.parent)!r}")
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    """`gateway analyze`: analyse, print the summary (text or JSON), write the CSV and the plot if asked."""
+    _check_output("--csv", args.csv)
+    _check_output("--plot", args.plot, ".png")
+    machine = load_machine(args.geometry)
+    result = an.analyze(machine, analyze_request(args, machine))
+    outputs: dict[str, Any] = {}
+    if args.csv:
+        outputs["csv"] = args.csv
+        outputs["csv_rows"] = _write("--csv", args.csv, lambda: an.write_csv(result, args.csv))
+    if args.plot:
+        _write("--plot", args.plot, lambda: an.write_plot(result, args.plot))
+        outputs["plot"] = args.plot
+    if args.json:
+        doc = result.summary.as_dict()
+        doc["outputs"] = outputs
+        print(json.dumps(doc, indent=2, allow_nan=False))
+    else:
+        print(an.format_summary(result.summary))
+        if args.csv:
+            print(f"\nwrote {args.csv}: {outputs['csv_rows']} rows x {len(an.COLUMNS)} columns")
+        if args.plot:
+            print(f"wrote {args.plot}")
+    return 0
+
+
+def _write(option: str, path: str, write: Callable[[], Any]) -> Any:
+    """Run a file-writing edge, turning an OS error into a usage error that names the option."""
+    try:
+        return write()
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot write: {exc.strerror or exc}") from None
+
+
+COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[[argparse.Namespace], int]]] = {
+    "analyze": (add_analyze_parser, run_analyze),
+}
+"""Subcommand name -> (register its parser, run it). `run` and `bench` are added here."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with one subparser per entry of COMMANDS."""
+    return _build()[0]
+
+
+def _build() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """The parser and its subparsers by name (so a subcommand reports its own unknown options)."""
+    parser = argparse.ArgumentParser(prog="gateway", description="LP-19 operator-assist CAN gateway tools.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    return parser, {name: add(sub) for name, (add, _) in COMMANDS.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: parse, dispatch, and report input errors as `gateway <cmd>: error: ...` with exit 2."""
+    parser, subparsers = _build()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        subparsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+    try:
+        return COMMANDS[args.command][1](args)
+    except (InputError, WorkspaceError, UsageError, an.RequestError) as exc:
+        print(f"gateway {args.command}: error: {exc}", file=sys.stderr)
+        return getattr(exc, "exit_code", EXIT_USAGE)
