@@ -173,10 +173,121 @@ def _write(option: str, path: str, write: Callable[[], Any]) -> Any:
         raise UsageError(f"{option} {path}: cannot write: {exc.strerror or exc}") from None
 
 
+def _bus_options(p: argparse.ArgumentParser) -> None:
+    """CAN bus options shared by `run`: CLI values override the config file, which overrides python-can's."""
+    p.add_argument("--config", metavar="FILE", help="gateway config (TOML; see deploy/gateway.example.toml)")
+    p.add_argument("--interface", help="python-can interface, e.g. socketcan, virtual (overrides the config)")
+    p.add_argument("--channel", help="CAN channel, e.g. can0, vcan0 (overrides the config)")
+    p.add_argument("--bitrate", type=int, help="bit rate, bit/s (overrides the config)")
+
+
+def add_run_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway run`: the gateway on a CAN bus."""
+    p = subparsers.add_parser(
+        "run", help="run the gateway on a CAN bus",
+        description="Run the gateway on a CAN bus at its fixed cycle: joystick and cylinder positions in, "
+                    "coordinated valve setpoints, status and DM1 out. Stops on SIGINT/SIGTERM (valves neutral).")
+    _bus_options(p)
+    p.add_argument("--geometry", metavar="FILE", help="machine file (TOML; overrides machine_file in the config)")
+    p.add_argument("--speed-mode", choices=("standard", "diverter"), help="override the config's speed_mode")
+    p.add_argument("--log", metavar="FILE", help="record every frame in and out (.log candump text, .blf, .asc)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="stop after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no status line on stderr")
+    return p
+
+
+def run_run(args: argparse.Namespace) -> int:
+    """`gateway run`: load and check everything first (nothing is sent on a bad input), then loop."""
+    import dataclasses
+    import signal
+
+    from . import runtime
+    from .config import load_config
+    from .core import GatewayCore
+
+    cfg = load_config(args.config)
+    bus_cfg = dataclasses.replace(
+        cfg.bus, **{k: v for k, v in (("interface", args.interface), ("channel", args.channel),
+                                      ("bitrate", args.bitrate)) if v is not None})
+    if args.speed_mode:
+        cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
+    machine = load_machine(args.geometry or cfg.machine_file)
+    core = GatewayCore(cfg, machine)
+    log = runtime.FrameLog(args.log, channel=bus_cfg.channel or "can0") if args.log else None
+    bus = runtime.open_bus(bus_cfg)
+    stop = {"now": False}
+
+    def _stop(signum: int, frame: Any) -> None:
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    last = {"t": 0.0}
+
+    def _status(c: GatewayCore) -> None:
+        r = c.report
+        if args.quiet or r is None or r.now_s - last["t"] < 1.0:
+            return
+        last["t"] = r.now_s
+        pose = f"x={r.pose.x_m:.3f} y={r.pose.y_m:.3f} m" if r.pose else "no pose"
+        faults = ",".join(sorted(f.name for f in r.active_faults)) or "-"
+        print(f"gateway: {r.state.name:12s} {r.mode.name:11s} {pose} cap={r.speed_cap:.2f} faults={faults} "
+              f"rejected={sum(c.counters.values())}", file=sys.stderr, flush=True)
+
+    try:
+        stats = runtime.run_realtime(core, bus, log=log, duration_s=args.duration, should_stop=lambda: stop["now"],
+                                     on_cycle=_status)
+        runtime.send_frames(bus, core.neutral_frames(), stats)
+    finally:
+        bus.shutdown()
+        if log is not None:
+            log.close()
+    period = stats.period_summary()
+    print(f"gateway: {stats.cycles} cycles, {stats.overruns} overruns, period {period['mean_s'] * 1000:.3f} ms "
+          f"(sd {period['std_s'] * 1000:.3f} ms, max {period['max_s'] * 1000:.3f} ms), frames in {stats.frames_in}, "
+          f"out {stats.frames_out}, send errors {stats.send_errors}", file=sys.stderr)
+    return 0
+
+
+def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway bench`: the main job on a fresh machine (no hardware, no root)."""
+    from .bench import SESSIONS
+
+    p = subparsers.add_parser(
+        "bench", help="gateway + simulated machine + scripted operator on python-can's virtual bus",
+        description="Run the gateway, the simulated LP-19 and a scripted operator together on python-can's "
+                    "in-process virtual bus: the coordinated approach in each speed mode and the manual-lever "
+                    "baseline. Prints progress and a summary table; writes frame logs and PNG plots.")
+    p.add_argument("--session", action="append", choices=list(SESSIONS), dest="sessions",
+                   help="run only this session (repeatable; default: all)")
+    p.add_argument("--out", default="out/bench", metavar="DIR", help="where logs and plots go (default %(default)s)")
+    p.add_argument("--clock", choices=("sim", "real"), default="sim",
+                   help="simulated lock-step clock (fast, reproducible; default) or real time")
+    p.add_argument("--geometry", metavar="FILE", help="machine file (TOML; default: the packaged LP-19)")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default %(default)s)")
+    p.add_argument("--no-log", action="store_true", help="do not write frame logs")
+    p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout (progress on stderr)")
+    return p
+
+
+def run_bench_command(args: argparse.Namespace) -> int:
+    """`gateway bench`."""
+    from .bench import SESSIONS, run_bench
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is not a directory")
+    return run_bench(args.sessions or list(SESSIONS), out_dir=out, clock=args.clock, log=not args.no_log,
+                     plots=not args.no_plots, as_json=args.json, seed=args.seed, machine_file=args.geometry)
+
+
 COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[[argparse.Namespace], int]]] = {
     "analyze": (add_analyze_parser, run_analyze),
+    "run": (add_run_parser, run_run),
+    "bench": (add_bench_parser, run_bench_command),
 }
-"""Subcommand name -> (register its parser, run it). `run` and `bench` are added here."""
+"""Subcommand name -> (register its parser, run it)."""
 
 
 def build_parser() -> argparse.ArgumentParser:

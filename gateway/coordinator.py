@@ -20,7 +20,7 @@ from .kinematics import modes
 from .kinematics.cylinders import joint_angles_from_lengths, lever_arms_m
 from .kinematics.evaluate import Evaluation, evaluate_joints
 from .kinematics.geometry import Machine
-from .valve import ValveCharacteristic, flow_for_velocity_l_min, machine_valves
+from .valve import ValveCharacteristic, flow_for_velocity_l_min, machine_valves, velocity_for_flow_m_s
 
 NEUTRAL: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -37,15 +37,18 @@ class CoordinatorConfig:
     max_jerk_m_s3: float = 4.0
     brake_accel_m_s2: float = 0.35
     approach_time_constant_s: float = 0.12
-    reach_stop_margin_m: float = 0.0
+    reach_stop_margin_m: float = 0.003
     stroke_stop_margin_m: float = 0.025
     rod_brake_accel_m_s2: float = 0.3
     singularity_slow_condition: float = 6.0
     path_hold_gain_1_s: float = 2.5
+    path_hold_integral_1_s2: float = 3.0
     path_hold_max_m_s: float = 0.12
     attitude_gain_1_s: float = 3.0
+    attitude_deadband_rad: float = 0.003
     attitude_max_rad_s: float = 0.3
-    manual_max_rod_speed_m_s: float = 0.25
+    manual_expo: float = 0.0
+    manual_rod_accel_m_s2: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,9 @@ class CoordinatorState:
     ax_m_s2: float = 0.0
     ay_m_s2: float = 0.0
     line_y_m: float | None = None
+    line_integral_m_s: float = 0.0
     attitude_ref_rad: float | None = None
+    rods_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -208,6 +213,24 @@ class Coordinator:
             return 0.0
         return (hi - condition) / (hi - lo)
 
+    def _path_hold(self, state: CoordinatorState, pose: Pose, want_vx: float, want_vy: float,
+                   dt_s: float) -> tuple[float | None, float, float]:
+        """PI correction back toward the line latched when a straight horizontal approach began.
+
+        Latched while the operator asks for horizontal motion only; released by any vertical command. The
+        integral removes the steady offset a valve's deadband or gain error would leave; it is clamped with
+        the output (anti-windup).
+        """
+        cfg = self.config
+        if want_vy != 0.0 or want_vx == 0.0:
+            return None, 0.0, 0.0
+        line_y = pose.y_m if state.line_y_m is None else state.line_y_m
+        err = line_y - pose.y_m
+        lim = cfg.path_hold_max_m_s
+        integral = max(-lim, min(lim, state.line_integral_m_s + cfg.path_hold_integral_1_s2 * err * dt_s))
+        hold = max(-lim, min(lim, cfg.path_hold_gain_1_s * err + integral))
+        return line_y, integral, hold
+
     def coordinated(self, state: CoordinatorState, pose: Pose, command: Command, dt_s: float,
                     diverter: bool) -> tuple[CoordinatorState, Output]:
         """One cycle of coordinated (CGD) control."""
@@ -229,15 +252,11 @@ class Coordinator:
             caps["reach"] = cap_x / abs(vx)
             vx = math.copysign(cap_x, vx)
             ax = 0.0
-        line_y = state.line_y_m
-        if want_vy == 0.0 and want_vx != 0.0:
-            line_y = pose.y_m if line_y is None else line_y
-            hold = max(-cfg.path_hold_max_m_s, min(cfg.path_hold_max_m_s, cfg.path_hold_gain_1_s * (line_y - pose.y_m)))
-        else:
-            line_y = None
-            hold = 0.0
+        line_y, integral, hold = self._path_hold(state, pose, want_vx, want_vy, dt_s)
         att_ref = pose.cgd_rad if state.attitude_ref_rad is None else state.attitude_ref_rad
-        att_rate = max(-cfg.attitude_max_rad_s, min(cfg.attitude_max_rad_s, cfg.attitude_gain_1_s * (att_ref - pose.cgd_rad)))
+        att_err = att_ref - pose.cgd_rad
+        att_err = 0.0 if abs(att_err) < cfg.attitude_deadband_rad else att_err
+        att_rate = max(-cfg.attitude_max_rad_s, min(cfg.attitude_max_rad_s, cfg.attitude_gain_1_s * att_err))
         ev = evaluate_joints(self.machine, pose.theta1, pose.theta2, vx, vy + hold, ax, ay,
                              cgd_rad=pose.cgd_rad, cgd_omega=att_rate,
                              pump_capacity_l_min=self.pump_capacity_l_min(diverter),
@@ -250,18 +269,26 @@ class Coordinator:
         spools, rods, pump_scale = self._to_spools(rods, diverter)
         flags = int(ev.flags.bits()) | int(steady.flags.bits()) & int(modes.Mode.ROD_ACCEL)
         scale = stroke * pump_scale
-        new_state = CoordinatorState(vx * scale, vy * scale, ax, ay, line_y, att_ref)
+        new_state = CoordinatorState(vx * scale, vy * scale, ax, ay, line_y, integral, att_ref)
         cap_total = min([1.0] + list(caps.values())) * pump_scale
         return new_state, Output(spools, rods, (vx * scale, (vy + hold) * scale), cap_total, caps, pump_scale,
                                  flags, modes.recommendation(flags))
 
-    def manual(self, pose: Pose, command: Command, diverter: bool) -> Output:
-        """Manual mode: one lever axis per valve section (Y boom, X arm, buttons stand), behind the limits."""
+    def manual(self, state: CoordinatorState, pose: Pose, command: Command, dt_s: float,
+               diverter: bool) -> tuple[CoordinatorState, Output]:
+        """Manual mode: one lever per valve section (Y boom, X arm, buttons stand), as on a conventional machine.
+
+        A full lever asks for the section's full flow; the rod velocity that gives is then held to the rod
+        acceleration limit and passed through the same stroke, reach and pump limits as coordinated motion.
+        """
         cfg = self.config
-        vmax = cfg.manual_max_rod_speed_m_s
-        rods = (shape_axis(command.y, cfg.deadband, cfg.expo) * vmax,
-                shape_axis(command.x, cfg.deadband, cfg.expo) * vmax,
-                command.stand * vmax)
+        levers_in = (command.y, command.x, command.stand)
+        wanted = []
+        for lever, cyl, valve in zip(levers_in, self.machine.cylinders, self._valves()):
+            flow = shape_axis(lever, cfg.deadband, cfg.manual_expo) * valve.flow_at_full_l_min
+            wanted.append(velocity_for_flow_m_s(cyl, flow))
+        step = cfg.manual_rod_accel_m_s2 * dt_s
+        rods = tuple(prev + max(-step, min(step, w - prev)) for prev, w in zip(state.rods_m_s, wanted))
         caps: dict[str, float] = {}
         levers = lever_arms_m(self.machine, pose.theta1, pose.theta2, pose.cgd_rad)
         w1 = rods[0] / float(levers[0])
@@ -287,8 +314,9 @@ class Coordinator:
             flags |= int(modes.Mode.STROKE_END)
         if pump_scale < 1.0:
             flags |= int(modes.Mode.PUMP_FLOW)
-        return Output(spools, rods, (vx * factor * pump_scale, vy * factor * pump_scale), factor * pump_scale,
-                      caps, pump_scale, flags, modes.recommendation(flags))
+        new_state = replace(reset(state), rods_m_s=rods)  # type: ignore[arg-type]
+        return new_state, Output(spools, rods, (vx * factor * pump_scale, vy * factor * pump_scale),
+                                 factor * pump_scale, caps, pump_scale, flags, modes.recommendation(flags))
 
     def _to_spools(self, rods: tuple[float, ...], diverter: bool) -> tuple[tuple[float, float, float], tuple[float, ...], float]:
         """Rod velocities -> flows -> one common pump scale -> spools through each section's characteristic."""
@@ -312,7 +340,8 @@ def _steady_eval(machine: Machine, pose: Pose, vx: float, vy: float) -> Evaluati
 
 def reset(state: CoordinatorState) -> CoordinatorState:
     """The state after motion stopped: no velocity, no latched line or attitude."""
-    return replace(state, vx_m_s=0.0, vy_m_s=0.0, ax_m_s2=0.0, ay_m_s2=0.0, line_y_m=None, attitude_ref_rad=None)
+    return replace(state, vx_m_s=0.0, vy_m_s=0.0, ax_m_s2=0.0, ay_m_s2=0.0, line_y_m=None, line_integral_m_s=0.0,
+                   attitude_ref_rad=None, rods_m_s=(0.0, 0.0, 0.0))
 
 
 __all__ = ["Command", "Coordinator", "CoordinatorConfig", "CoordinatorState", "NEUTRAL", "Output", "Pose",

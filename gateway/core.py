@@ -199,7 +199,8 @@ class GatewayCore:
             return co.reset(self.co_state), None, pose is None or pose.valid
         try:
             if self.mode == ActiveMode.MANUAL:
-                return self.co_state, self.coordinator.manual(pose, self._command(), self.config.diverter), True
+                return (*self.coordinator.manual(self.co_state, pose, self._command(), dt_s, self.config.diverter),
+                        True)
             return (*self.coordinator.coordinated(self.co_state, pose, self._command(), dt_s,
                                                   self.config.diverter), True)
         except (ArithmeticError, ValueError):
@@ -237,6 +238,12 @@ class GatewayCore:
                                   dict(out.caps) if (moving and out is not None) else {},
                                   out.cgd_velocity_m_s if (moving and out is not None) else (0.0, 0.0))
         return self._transmit(now_s, decision, spools, state, pose, cap, flags, rec)
+
+    def neutral_frames(self) -> list[Frame]:
+        """Valve frames commanding neutral with the fail-safe bit: what the gateway sends when it stops."""
+        frames = [self.db.encode_valve(i, 0, ValveState.BLOCK, True, self.valve_counter) for i in range(3)]
+        self.valve_counter = (self.valve_counter + 1) % 16
+        return frames
 
     def _clamp(self, pose: co.Pose | None, spools: tuple[float, ...]) -> tuple[float, float, float]:
         """Last line of defence: within +/-1000 and never driving a rod further into an end stop."""

@@ -81,19 +81,21 @@ def test_diverter_mode_speed_is_067():
 def test_reach_cap_is_direction_aware():
     coord = co.Coordinator(M)
     near_max = pose_at(7.95)
+    margin = coord.config.reach_stop_margin_m
     cap_out, _ = coord.reach_cap(near_max, 0.39, 0.0)
-    assert cap_out == pytest.approx(math.sqrt(2 * 0.35 * 0.05))
-    assert coord.reach_cap(pose_at(7.995), 0.39, 0.0)[0] == pytest.approx(0.005 / 0.12, rel=1e-6)
+    assert cap_out == pytest.approx(math.sqrt(2 * 0.35 * (0.05 - margin)))
+    assert coord.reach_cap(pose_at(7.995 - margin), 0.39, 0.0)[0] == pytest.approx(0.005 / 0.12, rel=1e-6)
     cap_back, _ = coord.reach_cap(near_max, -0.39, 0.0)
     assert cap_back == pytest.approx(0.39)
-    at_max = pose_at(8.0)
+    at_max = pose_at(8.0 - margin)
     assert coord.reach_cap(at_max, 0.39, 0.0)[0] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_coordinated_command_never_moves_beyond_max_reach():
     coord = co.Coordinator(M)
     state = co.CoordinatorState(vx_m_s=0.39)
-    state, out = coord.coordinated(state, pose_at(8.0), co.Command(0.0, 1.0), 0.01, False)
+    state, out = coord.coordinated(state, pose_at(8.0 - coord.config.reach_stop_margin_m), co.Command(0.0, 1.0),
+                                   0.01, False)
     assert out.cgd_velocity_m_s[0] <= 1e-12
     assert out.caps["reach"] == pytest.approx(0.0, abs=1e-9)
     assert all(abs(s) <= 1e-9 for s in out.spool_permille[:2])
@@ -143,7 +145,20 @@ def test_path_hold_pushes_back_toward_the_latched_line():
     state = co.CoordinatorState(vx_m_s=0.39, line_y_m=Y)
     low = pose_at(6.0, Y - 0.02)
     _, out = coord.coordinated(state, low, co.Command(0.0, 1.0), 0.01, False)
-    assert out.cgd_velocity_m_s[1] == pytest.approx(coord.config.path_hold_gain_1_s * 0.02, rel=1e-6)
+    cfg = coord.config
+    assert out.cgd_velocity_m_s[1] == pytest.approx((cfg.path_hold_gain_1_s + cfg.path_hold_integral_1_s2 * 0.01)
+                                                    * 0.02, rel=1e-6)
+
+
+def test_path_hold_integral_removes_a_steady_offset_and_is_clamped():
+    coord = co.Coordinator(M)
+    cfg = coord.config
+    state = co.CoordinatorState(vx_m_s=0.39, line_y_m=Y)
+    low = pose_at(6.0, Y - 0.01)
+    for _ in range(1000):
+        state, out = coord.coordinated(state, low, co.Command(0.0, 1.0), 0.01, False)
+    assert state.line_integral_m_s == pytest.approx(cfg.path_hold_max_m_s)
+    assert out.cgd_velocity_m_s[1] == pytest.approx(cfg.path_hold_max_m_s, rel=1e-6)
 
 
 def test_vertical_command_releases_the_line():
@@ -165,20 +180,35 @@ def test_stand_holds_the_cgd_attitude_in_coordinated_motion():
     assert abs(w2) > 0.01
 
 
-def test_manual_mode_maps_one_axis_per_section():
+def manual_run(coord, pose, command, cycles=100):
+    state = co.CoordinatorState()
+    for _ in range(cycles):
+        state, out = coord.manual(state, pose, command, 0.01, False)
+    return out
+
+
+def test_manual_mode_maps_one_axis_per_section_full_lever_full_flow():
     coord = co.Coordinator(M)
-    out = coord.manual(pose_at(5.0), co.Command(0.0, 1.0), False)
-    assert out.rod_velocity_m_s[0] == pytest.approx(coord.config.manual_max_rod_speed_m_s)
+    out = manual_run(coord, pose_at(5.0), co.Command(0.0, 1.0))
+    full = M.hydraulics.valve_flow_l_min
+    assert out.rod_velocity_m_s[0] == pytest.approx(full / 60000 / M.cylinders[0].piston_area_m2, rel=1e-9)
     assert out.rod_velocity_m_s[1:] == (0.0, 0.0)
-    out = coord.manual(pose_at(5.0), co.Command(0.0, 0.0, stand=-1.0), False)
-    assert out.rod_velocity_m_s[2] == pytest.approx(-coord.config.manual_max_rod_speed_m_s)
+    assert out.spool_permille[0] == pytest.approx(1000.0)
+    out = manual_run(coord, pose_at(5.0), co.Command(0.0, 0.0, stand=-1.0))
+    assert out.rod_velocity_m_s[2] == pytest.approx(-full / 60000 / M.cylinders[2].annulus_area_m2, rel=1e-9)
+
+
+def test_manual_lever_step_is_rate_limited():
+    coord = co.Coordinator(M)
+    state, out = coord.manual(co.CoordinatorState(), pose_at(5.0), co.Command(0.0, 1.0), 0.01, False)
+    assert out.rod_velocity_m_s[0] == pytest.approx(coord.config.manual_rod_accel_m_s2 * 0.01)
 
 
 def test_manual_mode_is_capped_at_max_reach():
     coord = co.Coordinator(M)
-    pose = pose_at(8.0)
+    pose = pose_at(8.0 - coord.config.reach_stop_margin_m)
     levers = lever_arms_m(M, pose.theta1, pose.theta2)
     outward_arm = -1.0 if float(levers[1]) < 0 else 1.0
-    out = coord.manual(pose, co.Command(outward_arm, 0.0), False)
+    out = manual_run(coord, pose, co.Command(outward_arm, 0.0))
     assert out.cgd_velocity_m_s[0] <= 1e-9
     assert out.flags & Mode.MAX_REACH

@@ -85,29 +85,41 @@ def _scurve_ramp(v: float, accel: float, jerk: float) -> tuple[float, float]:
     return peak, 2.0 * peak / jerk
 
 
-def scurve(distance_m: float, speed_m_s: float, accel_m_s2: float, jerk_m_s3: float) -> Profile:
-    """Seven-segment jerk-limited profile; the cruise speed drops below V if the path is too short for it."""
+def scurve(distance_m: float, speed_m_s: float, accel_m_s2: float, jerk_m_s3: float,
+           decel_m_s2: float | None = None) -> Profile:
+    """Seven-segment jerk-limited profile; the cruise speed drops below V if the path is too short for it.
+
+    decel_m_s2 (default: accel_m_s2) sets a different peak deceleration for the stop, as when a controller
+    plans a gentler braking toward a limit than its start.
+    """
     _positive(distance_m, "distance")
     _positive(speed_m_s, "speed")
     _positive(accel_m_s2, "acceleration")
     _positive(jerk_m_s3, "jerk")
+    decel = accel_m_s2 if decel_m_s2 is None else _positive(decel_m_s2, "deceleration")
+
+    def ramps_distance(v: float) -> float:
+        return v * (_scurve_ramp(v, accel_m_s2, jerk_m_s3)[1] + _scurve_ramp(v, decel, jerk_m_s3)[1]) / 2.0
+
     v = speed_m_s
-    if v * _scurve_ramp(v, accel_m_s2, jerk_m_s3)[1] > distance_m:
+    if ramps_distance(v) > distance_m:
         lo, hi = 0.0, v
         for _ in range(100):
             mid = 0.5 * (lo + hi)
-            if mid * _scurve_ramp(mid, accel_m_s2, jerk_m_s3)[1] > distance_m:
+            if ramps_distance(mid) > distance_m:
                 hi = mid
             else:
                 lo = mid
         v = lo
-    peak, ramp = _scurve_ramp(v, accel_m_s2, jerk_m_s3)
-    tj = peak / jerk_m_s3
-    tc = ramp - 2.0 * tj
-    cruise = (distance_m - v * ramp) / v
-    up = [(tj, 0.0, jerk_m_s3), (tc, peak, 0.0), (tj, peak, -jerk_m_s3)]
-    down = [(tj, 0.0, -jerk_m_s3), (tc, -peak, 0.0), (tj, -peak, jerk_m_s3)]
-    return _chain("scurve", 0.0, up + [(cruise, 0.0, 0.0)] + down)
+    pieces = []
+    for sign, limit in ((1.0, accel_m_s2), (-1.0, decel)):
+        peak, ramp = _scurve_ramp(v, limit, jerk_m_s3)
+        tj = peak / jerk_m_s3
+        a = sign * peak
+        j = sign * jerk_m_s3
+        pieces.append([(tj, 0.0, j), (ramp - 2.0 * tj, a, 0.0), (tj, a, -j)])
+    cruise = (distance_m - ramps_distance(v)) / v
+    return _chain("scurve", 0.0, pieces[0] + [(cruise, 0.0, 0.0)] + pieces[1])
 
 
 def make_profile(name: str, distance_m: float, speed_m_s: float, accel_m_s2: float | None = None,

@@ -1,0 +1,321 @@
+"""`gateway bench`: the gateway, the simulated machine and a scripted operator together on python-can's
+in-process virtual bus, no hardware, no root.
+
+Each session puts a GatewayCore and a SimNode on their own python-can `virtual` bus instances of one channel
+and moves every frame through it. The clock is simulated by default (lock-step, as fast as the machine
+allows, reproducible); `--clock real` paces the same loop on time.monotonic(). Sessions:
+    approach-standard   coordinated approach 3.8 -> 8.0 m and back, 0.39 m/s mode
+    approach-diverter   the same in the 0.67 m/s mode (pump + diverter)
+    manual-standard     the manual-lever baseline: a person working boom and arm levers separately
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from .config import GatewayConfig
+from .core import GatewayCore
+from .kinematics import load_machine, motion
+from .kinematics.geometry import CYLINDER_NAMES, Machine
+from .runtime import FrameLog
+
+SESSIONS: dict[str, tuple[str, str]] = {
+    "approach-standard": ("approach", "standard"),
+    "approach-diverter": ("approach-diverter", "diverter"),
+    "manual-standard": ("manual", "standard"),
+}
+SIM_STEP_S = 0.002
+ARRIVE_TOL_M = 0.01
+
+
+@dataclass
+class SessionResult:
+    """What one bench session measured (SI units) and the arrays behind its plots."""
+
+    name: str
+    scenario: str
+    speed_mode: str
+    duration_s: float
+    approach_time_s: float | None
+    predicted_time_s: float | None
+    vertical_dev_max_m: float | None
+    vertical_dev_rms_m: float | None
+    peak_reach_m: float
+    reach_cap_from_m: float | None
+    peak_rod_velocity_m_s: dict[str, float]
+    peak_rod_accel_m_s2: dict[str, float]
+    frames_gateway_rx: int
+    frames_gateway_tx: int
+    frames_sim_rx: int
+    frames_sim_tx: int
+    rejected: dict[str, int]
+    faults: list[str]
+    final_state: str
+    trace: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly summary (no arrays)."""
+        out = {k: v for k, v in self.__dict__.items() if k != "trace"}
+        return out
+
+
+def _drain(bus: can.BusABC) -> list[tuple[int, bytes, bool]]:
+    frames = []
+    while True:
+        msg = bus.recv(timeout=0.0)
+        if msg is None:
+            return frames
+        frames.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+
+
+def _send(bus: can.BusABC, frames: list) -> None:
+    for f in frames:
+        bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=True))
+
+
+def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
+    """The kinematic layer's prediction: an S-curve over the reach range with the coordinator's limits."""
+    c = config.coordination
+    v = c.speed_diverter_m_s if config.diverter else c.speed_standard_m_s
+    d = machine.approach.max_reach_m - machine.approach.min_reach_m
+    return motion.scurve(d, v, c.max_accel_m_s2, c.max_jerk_m_s3, c.brake_accel_m_s2).duration_s
+
+
+def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim", log_path: Path | None = None,
+                max_duration_s: float = 60.0, seed: int = 0,
+                progress: Callable[[str], None] | None = None) -> SessionResult:
+    """Run one session to the end of its operator script (or max_duration_s) and measure it."""
+    from sim.scenarios import build_node
+
+    scenario, speed_mode = SESSIONS[name]
+    machine = machine or load_machine()
+    config = replace(GatewayConfig(), speed_mode=speed_mode)
+    core = GatewayCore(config, machine)
+    node = build_node(scenario, machine=machine, seed=seed, trace_period_s=0.01)
+    channel = f"lp19-bench-{uuid.uuid4().hex[:8]}"
+    gw_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    sim_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    log = FrameLog(log_path, channel="vcan0") if log_path is not None else None
+    per_cycle = max(1, round(config.loop.cycle_s / SIM_STEP_S))
+    rec: dict[str, list] = {k: [] for k in ("t", "state", "spool", "cap", "reach_cap", "flags", "x", "y")}
+    gw_rx = gw_tx = 0
+    start_wall = time.monotonic()
+    tick = 0
+    next_progress = 0.0
+    try:
+        while True:
+            t = tick * SIM_STEP_S
+            if t > max_duration_s or node.operator_state.phase == "done":
+                break
+            if clock == "real":
+                pause = start_wall + t - time.monotonic()
+                if pause > 0:
+                    time.sleep(pause)
+            sim_in = _drain(sim_bus)
+            _send(sim_bus, node.step(t, [(i, d) for i, d, _ in sim_in]))
+            if tick % per_cycle == 0:
+                frames = _drain(gw_bus)
+                out = core.step(t, frames)
+                _send(gw_bus, out)
+                gw_rx += len(frames)
+                gw_tx += len(out)
+                if log is not None:
+                    for i, d, ext in frames:
+                        log.write(t, i, d, ext, True)
+                    for f in out:
+                        log.write(t, f.arbitration_id, f.data, True, False)
+                r = core.report
+                rec["t"].append(t)
+                rec["state"].append(int(r.state))
+                rec["spool"].append(r.spool_permille)
+                rec["cap"].append(r.speed_cap)
+                rec["reach_cap"].append(r.caps.get("reach", 1.0))
+                rec["flags"].append(r.flags)
+                rec["x"].append(r.pose.x_m if r.pose else math.nan)
+                rec["y"].append(r.pose.y_m if r.pose else math.nan)
+            if progress is not None and t >= next_progress:
+                next_progress += 1.0
+                p = node.pose
+                progress(f"[{name}] t={t:5.1f} s  CGD x={p.cgd_x_m:5.2f} m y={p.cgd_y_m:+.3f} m  "
+                         f"gateway {core.report.state.name if core.report else '-'}  "
+                         f"operator {node.operator_state.phase}")
+            tick += 1
+    finally:
+        gw_bus.shutdown()
+        sim_bus.shutdown()
+        if log is not None:
+            log.close()
+    return _measure(name, scenario, speed_mode, machine, config, core, node, rec, gw_rx, gw_tx, tick * SIM_STEP_S)
+
+
+def _measure(name: str, scenario: str, speed_mode: str, machine: Machine, config: GatewayConfig,
+             core: GatewayCore, node: Any, rec: dict[str, list], gw_rx: int, gw_tx: int,
+             duration_s: float) -> SessionResult:
+    """Approach time, vertical deviation, reach, rod peaks and frame counts from the two nodes' records."""
+    tr = node.trace.arrays()
+    t, x, y = tr["t_s"], tr["cgd_x_m"], tr["cgd_y_m"]
+    vel = tr["velocity_m_s"].reshape(-1, 3)
+    appr = machine.approach
+    coordinated = scenario.startswith("approach")
+    start = node.phase_time("forward") if coordinated else node.phase_time("work")
+    if coordinated:
+        arrive_idx = np.flatnonzero(x >= appr.max_reach_m - ARRIVE_TOL_M)
+        t_arrive = float(t[arrive_idx[0]]) if arrive_idx.size else None
+    else:
+        t_arrive = node.phase_time("arrived")
+    approach_time = dev_max = dev_rms = None
+    if start is not None and t_arrive is not None:
+        approach_time = t_arrive - start
+        seg = (t >= start) & (t <= t_arrive)
+        dev = y[seg] - appr.height_m
+        dev_max = float(np.max(np.abs(dev)))
+        dev_rms = float(np.sqrt(np.mean(dev * dev)))
+    elif start is not None:
+        seg = t >= start
+        dev = y[seg] - appr.height_m
+        if dev.size:
+            dev_max = float(np.max(np.abs(dev)))
+            dev_rms = float(np.sqrt(np.mean(dev * dev)))
+    acc = np.gradient(vel, t, axis=0) if len(t) > 2 else np.zeros_like(vel)
+    kernel = np.ones(5) / 5.0
+    acc = np.stack([np.convolve(acc[:, i], kernel, mode="same") for i in range(3)], axis=1) if len(t) > 5 else acc
+    reach_cap = np.asarray(rec["reach_cap"])
+    capped = np.flatnonzero(reach_cap < 0.999)
+    rx = np.asarray(rec["x"])
+    faults = sorted({f.name for r in [core.report] if r for f in r.active_faults})
+    predicted = predicted_approach_s(machine, config) if scenario.startswith("approach") else None
+    arrays = {
+        "t_s": t, "cgd_x_m": x, "cgd_y_m": y, "extension_m": tr["extension_m"].reshape(-1, 3),
+        "spool_permille": tr["spool_permille"].reshape(-1, 3), "gw_t_s": np.asarray(rec["t"]),
+        "gw_cap": np.asarray(rec["cap"]), "gw_reach_cap": reach_cap, "gw_state": np.asarray(rec["state"]),
+        "gw_flags": np.asarray(rec["flags"]),
+    }
+    return SessionResult(
+        name=name, scenario=scenario, speed_mode=speed_mode, duration_s=duration_s,
+        approach_time_s=approach_time, predicted_time_s=predicted,
+        vertical_dev_max_m=dev_max, vertical_dev_rms_m=dev_rms, peak_reach_m=float(np.max(x)),
+        reach_cap_from_m=float(rx[capped[0]]) if capped.size else None,
+        peak_rod_velocity_m_s={n: float(np.max(np.abs(vel[:, i]))) for i, n in enumerate(CYLINDER_NAMES)},
+        peak_rod_accel_m_s2={n: float(np.max(np.abs(acc[:, i]))) for i, n in enumerate(CYLINDER_NAMES)},
+        frames_gateway_rx=gw_rx, frames_gateway_tx=gw_tx, frames_sim_rx=node.stats.frames_received,
+        frames_sim_tx=node.stats.frames_sent,
+        rejected={r.name: n for r, n in core.counters.items() if n},
+        faults=faults, final_state=core.report.state.name if core.report else "-", trace=arrays)
+
+
+def summary_table(results: list[SessionResult]) -> str:
+    """The bench's closing table, one column per session."""
+    def f(v: Any, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    rows = [
+        ("approach time 3.8 -> 8.0 m (*)", lambda r: f(r.approach_time_s, ".2f") + " s"),
+        ("predicted (S-curve, kinematic layer)", lambda r: f(r.predicted_time_s, ".2f") + " s"),
+        ("vertical deviation max", lambda r: f(None if r.vertical_dev_max_m is None else r.vertical_dev_max_m * 1000, ".1f") + " mm"),
+        ("vertical deviation RMS", lambda r: f(None if r.vertical_dev_rms_m is None else r.vertical_dev_rms_m * 1000, ".1f") + " mm"),
+        ("peak reach", lambda r: f(r.peak_reach_m, ".4f") + " m"),
+        ("reach cap engaged from", lambda r: f(r.reach_cap_from_m, ".3f") + " m"),
+        *[(f"peak rod velocity {n}", (lambda n: lambda r: f(r.peak_rod_velocity_m_s[n], ".3f") + " m/s")(n))
+          for n in CYLINDER_NAMES],
+        *[(f"peak rod accel {n}", (lambda n: lambda r: f(r.peak_rod_accel_m_s2[n], ".3f") + " m/s^2")(n))
+          for n in CYLINDER_NAMES],
+        ("frames gateway rx / tx", lambda r: f"{r.frames_gateway_rx} / {r.frames_gateway_tx}"),
+        ("frames sim rx / tx", lambda r: f"{r.frames_sim_rx} / {r.frames_sim_tx}"),
+        ("rejected frames", lambda r: str(sum(r.rejected.values()))),
+        ("faults", lambda r: ", ".join(r.faults) or "none"),
+        ("session length", lambda r: f(r.duration_s, ".1f") + " s"),
+    ]
+    width = max(len(label) for label, _ in rows) + 2
+    cols = [max(len(r.name), 14) + 2 for r in results]
+    lines = ["".ljust(width) + "".join(r.name.rjust(c) for r, c in zip(results, cols))]
+    for label, get in rows:
+        lines.append(label.ljust(width) + "".join(get(r).rjust(c) for r, c in zip(results, cols)))
+    lines.append("(*) coordinated: from the push until within 10 mm of the maximum reach; manual: until the "
+                 "operator judges the CGD arrived")
+    return "\n".join(lines)
+
+
+def write_plots(results: list[SessionResult], out_dir: Path) -> list[Path]:
+    """PNG plots: the CGD paths, and per session cylinder positions, setpoints and the speed cap."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for r in results:
+        ax.plot(r.trace["cgd_x_m"], r.trace["cgd_y_m"], label=r.name)
+    ax.set_xlabel("CGD reach x (m)")
+    ax.set_ylabel("CGD height y (m)")
+    ax.set_title("CGD path: coordinated approach against the manual-lever baseline")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    p = out_dir / "bench_cgd_path.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    for r in results:
+        fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+        tt = r.trace["t_s"]
+        for i, n in enumerate(CYLINDER_NAMES):
+            axes[0].plot(tt, r.trace["extension_m"][:, i] * 1000, label=n)
+            axes[1].plot(tt, r.trace["spool_permille"][:, i], label=n)
+        axes[0].set_ylabel("rod extension (mm)")
+        axes[1].set_ylabel("spool run (per mille)")
+        axes[2].plot(r.trace["gw_t_s"], r.trace["gw_cap"], label="speed cap (all caps x pump)")
+        axes[2].plot(r.trace["gw_t_s"], r.trace["gw_reach_cap"], label="reach cap", linestyle="--")
+        axes[2].set_ylabel("cap factor")
+        axes[2].set_xlabel("time (s)")
+        axes[2].set_ylim(-0.05, 1.05)
+        for a in axes:
+            a.grid(True, alpha=0.3)
+            a.legend(loc="best", fontsize=8)
+        axes[0].set_title(f"{r.name}: cylinders, setpoints and speed cap")
+        fig.tight_layout()
+        p = out_dir / f"bench_{r.name}.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def run_bench(sessions: list[str], *, out_dir: Path, clock: str = "sim", log: bool = True, plots: bool = True,
+              as_json: bool = False, seed: int = 0, machine_file: str | None = None) -> int:
+    """The main job: run each session, print progress and the summary table, write the log and the plots."""
+    machine = load_machine(machine_file)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = []
+    echo = (lambda s: print(s, file=sys.stderr)) if as_json else (lambda s: print(s, flush=True))
+    for name in sessions:
+        log_path = out_dir / f"bench_{name}.log" if log else None
+        echo(f"== session {name} ({'simulated' if clock == 'sim' else 'real-time'} clock)")
+        results.append(run_session(name, machine=machine, clock=clock, log_path=log_path, seed=seed,
+                                   progress=echo))
+    written = write_plots(results, out_dir) if plots else []
+    if as_json:
+        doc = {"sessions": {r.name: r.as_dict() for r in results}, "plots": [str(p) for p in written],
+               "logs": [str(out_dir / f"bench_{r.name}.log") for r in results] if log else []}
+        print(json.dumps(doc, indent=2))
+    else:
+        print()
+        print(summary_table(results))
+        print()
+        if log:
+            print(f"frame logs (candump -L format; replay: python -m can.player FILE): "
+                  f"{', '.join(str(out_dir / f'bench_{r.name}.log') for r in results)}")
+        if written:
+            print(f"plots: {', '.join(str(p) for p in written)}")
+    return 0
