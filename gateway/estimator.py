@@ -1,0 +1,183 @@
+"""Per-cylinder rod position/velocity Kalman filter with an innovation (NIS) gate.
+
+Model choice: constant velocity with white-noise acceleration (dim_x = 2: rod_m, rod_m_s).
+The rods' accelerations (a few m/s², changing within one valve response) are not
+persistent enough to be worth a state: a third (acceleration) state raises velocity
+noise at the same manoeuvre tolerance and adds a lag-prone double differentiation.
+With the default acceleration spectral density q = 0.2 m²/s³ (equivalent white
+acceleration sqrt(q/dt) ≈ 4.5 m/s² per 10 ms cycle) accelerations up to 10 m/s² with
+1000 m/s³ jerk pass the gate without a single rejection (benchmarks/bench_estimator.py),
+at the price of a velocity noise of ≈ 12 mm/s rms on a 0.06 mm sensor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+CHI2_1DOF_Q9999 = 15.137
+"""Chi-square 1-dof 0.9999 quantile: a healthy sensor is rejected once per 10⁴ frames."""
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Filter tuning and fault thresholds for one cylinder position sensor (SI units)."""
+
+    measurement_std_m: float = 6.0e-5
+    """0.05 mm sensor noise ⊕ 0.1 mm/√12 = 0.029 mm quantisation ≈ 0.058 mm, rounded up."""
+    accel_psd_m2_s3: float = 0.2
+    """White-noise acceleration spectral density q; see the module docstring."""
+    dt_s: float = 0.010
+    """Nominal sensor/cycle period."""
+    initial_velocity_std_m_s: float = 0.5
+    """Velocity uncertainty after reset: the rods' maximum speed."""
+    nis_gate: float = CHI2_1DOF_Q9999
+    """A measurement whose normalised innovation squared exceeds this is rejected."""
+    max_consecutive_rejections: int = 5
+    """This many rejections in a row raise the (latched) innovation fault."""
+    timeout_s: float = 0.050
+    """Age of the last accepted measurement beyond which the sensor is timed out (5 periods)."""
+
+    def __post_init__(self) -> None:
+        positive = (self.measurement_std_m, self.accel_psd_m2_s3, self.dt_s,
+                    self.initial_velocity_std_m_s, self.nis_gate, self.timeout_s)
+        if not all(math.isfinite(v) and v > 0.0 for v in positive):
+            raise ValueError(f"EstimatorConfig values must be finite and > 0: {self}")
+        if self.max_consecutive_rejections < 1:
+            raise ValueError("max_consecutive_rejections must be >= 1")
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """Outcome of one measurement: accepted into the state or rejected by the gate."""
+
+    accepted: bool
+    nis: float
+
+
+def column_z(rod_m: float | np.ndarray) -> np.ndarray:
+    """Return a scalar measurement as the (1, 1) column filterpy needs; a 1-D z corrupts x."""
+    z = np.asarray(rod_m, dtype=float)
+    if z.size != 1:
+        raise ValueError(f"one rod position expected, got shape {z.shape}")
+    return z.reshape(1, 1)
+
+
+def transition(dt_s: float) -> np.ndarray:
+    """Constant-velocity state transition over dt_s."""
+    return np.array([[1.0, dt_s], [0.0, 1.0]])
+
+
+def process_noise(dt_s: float, accel_psd_m2_s3: float) -> np.ndarray:
+    """Discretised continuous white-noise-acceleration covariance over dt_s."""
+    return accel_psd_m2_s3 * np.array([[dt_s**3 / 3.0, dt_s**2 / 2.0],
+                                       [dt_s**2 / 2.0, dt_s]])
+
+
+class CylinderEstimator:
+    """Kalman filter of one rod's position and velocity with NIS gating and fault latching."""
+
+    def __init__(self, config: EstimatorConfig = EstimatorConfig()) -> None:
+        self.config = config
+        self._kf = KalmanFilter(dim_x=2, dim_z=1)
+        self._kf.H = np.array([[1.0, 0.0]])
+        self._kf.R = np.array([[config.measurement_std_m**2]])
+        self._model_dt_s = config.dt_s
+        self._F = transition(config.dt_s)
+        self._Q = process_noise(config.dt_s, config.accel_psd_m2_s3)
+        self._initialised = False
+        self._rejections = 0
+        self._fault = False
+        self._last_accepted_s: float | None = None
+
+    def reset(self, rod_m: float, now_s: float) -> None:
+        """(Re-)initialise at a measured position, at rest, clearing rejections and the fault."""
+        if not (math.isfinite(rod_m) and math.isfinite(now_s)):
+            raise ValueError("reset needs a finite rod position and time")
+        self._kf.x = np.array([[float(rod_m)], [0.0]])
+        self._kf.P = np.diag([self.config.measurement_std_m**2,
+                              self.config.initial_velocity_std_m_s**2])
+        self._initialised = True
+        self._rejections = 0
+        self._fault = False
+        self._last_accepted_s = now_s
+
+    def predict(self, dt_s: float) -> None:
+        """Propagate the state by dt_s; call once per cycle, also when the frame is missing."""
+        if not (math.isfinite(dt_s) and dt_s >= 0.0):
+            raise ValueError(f"dt_s must be finite and >= 0, got {dt_s}")
+        if not self._initialised or dt_s == 0.0:
+            return
+        if dt_s != self._model_dt_s:
+            self._model_dt_s = dt_s
+            self._F = transition(dt_s)
+            self._Q = process_noise(dt_s, self.config.accel_psd_m2_s3)
+        self._kf.predict(F=self._F, Q=self._Q)
+
+    def update(self, rod_m: float | np.ndarray, now_s: float) -> UpdateResult:
+        """Gate a measurement on its NIS; only an accepted one touches the state."""
+        z = column_z(rod_m)
+        if not self._initialised:
+            if math.isfinite(z[0, 0]) and math.isfinite(now_s):
+                self.reset(z[0, 0], now_s)
+                return UpdateResult(True, 0.0)
+            return self._reject(math.inf)
+        x, P = self._kf.x, self._kf.P
+        y = z[0, 0] - x[0, 0]
+        s = P[0, 0] + self._kf.R[0, 0]
+        nis = y * y / s
+        if self._fault or not math.isfinite(nis) or nis > self.config.nis_gate:
+            return self._reject(nis if math.isfinite(nis) else math.inf)
+        self._kf.update(z)
+        self._rejections = 0
+        self._last_accepted_s = now_s
+        return UpdateResult(True, float(nis))
+
+    def _reject(self, nis: float) -> UpdateResult:
+        """Count a rejection and latch the innovation fault at the threshold."""
+        self._rejections += 1
+        if self._rejections >= self.config.max_consecutive_rejections:
+            self._fault = True
+        return UpdateResult(False, float(nis))
+
+    @property
+    def initialised(self) -> bool:
+        """True once a first measurement (or reset) has set the state."""
+        return self._initialised
+
+    @property
+    def rod_m(self) -> float:
+        """Estimated rod position (m); NaN before initialisation."""
+        return float(self._kf.x[0, 0]) if self._initialised else math.nan
+
+    @property
+    def velocity_m_s(self) -> float:
+        """Estimated rod velocity (m/s); NaN before initialisation."""
+        return float(self._kf.x[1, 0]) if self._initialised else math.nan
+
+    @property
+    def position_std_m(self) -> float:
+        """One-sigma position uncertainty (m) of the current estimate."""
+        return math.sqrt(self._kf.P[0, 0]) if self._initialised else math.inf
+
+    @property
+    def consecutive_rejections(self) -> int:
+        """Measurements rejected in a row since the last accepted one (or reset)."""
+        return self._rejections
+
+    @property
+    def innovation_fault(self) -> bool:
+        """Latched after max_consecutive_rejections; cleared only by reset()."""
+        return self._fault
+
+    def age_s(self, now_s: float) -> float | None:
+        """Time since the last accepted measurement; None if there never was one."""
+        return None if self._last_accepted_s is None else now_s - self._last_accepted_s
+
+    def timed_out(self, now_s: float) -> bool:
+        """True if no measurement was accepted within timeout_s (or ever)."""
+        age = self.age_s(now_s)
+        return age is None or not age <= self.config.timeout_s

@@ -1,0 +1,525 @@
+"""Fail-safe supervisor: pure state machine from per-cycle inputs to motion permission and DM1.
+
+Safe state: no motion (valves to neutral), reached in the same cycle a fault condition
+appears. Motion is allowed only in ACTIVE, entered by a deliberate operator action
+(enable rising edge at neutral), and after any fault only through FAULT → READY → ACTIVE,
+i.e. neutral seen with the fault gone, enable pressed to acknowledge, then pressed again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import Enum, IntEnum
+from typing import Mapping
+
+from gateway.estimator import EstimatorConfig
+
+SPN_PROPRIETARY_MIN = 520192
+SPN_PROPRIETARY_MAX = 524287
+OCCURRENCE_COUNT_MAX = 126
+"""J1939 occurrence counts are 7 bits; 127 means 'not available'."""
+
+
+class State(IntEnum):
+    """Supervisor state; the values are transmitted on the bus."""
+
+    INIT = 0
+    WAIT_NEUTRAL = 1
+    READY = 2
+    ACTIVE = 3
+    FAULT = 4
+
+
+class Source(IntEnum):
+    """Message sources the gateway receives and checks."""
+
+    JOYSTICK = 0
+    BOOM = 1
+    ARM = 2
+    STAND = 3
+
+
+CYLINDERS: tuple[Source, Source, Source] = (Source.BOOM, Source.ARM, Source.STAND)
+"""Order of CycleInputs.sensors."""
+
+
+class EventKind(IntEnum):
+    """Result of the integrity checks on one received frame."""
+
+    GOOD = 0
+    BAD_CHECKSUM = 1
+    BAD_COUNTER = 2
+    WRONG_LENGTH = 3
+    OUT_OF_RANGE = 4
+    NOT_AVAILABLE = 5
+
+
+class FaultKind(Enum):
+    """Failure class; with the source it identifies a Fault."""
+
+    TIMEOUT = "timeout"
+    CHECKSUM = "checksum"
+    COUNTER = "counter"
+    WRONG_LENGTH = "wrong length"
+    OUT_OF_RANGE = "out of range"
+    NOT_AVAILABLE = "not available"
+    DEVICE_ERROR = "device error"
+    INNOVATION = "innovation"
+    OUT_OF_STROKE = "out of stroke"
+    NOT_RESPONDING = "not responding"
+    NOT_FINITE = "not finite"
+    COMPUTE = "compute"
+    CONFIG = "config"
+
+
+class Fault(Enum):
+    """Fault with its J1939 DTC: SPN = 520200 + 10·class + source (0 joystick, 1 boom, 2 arm, 3 stand)."""
+
+    JOYSTICK_TIMEOUT = (520200, 9, FaultKind.TIMEOUT, Source.JOYSTICK, "Joystick message not received")
+    SENSOR_TIMEOUT_BOOM = (520201, 9, FaultKind.TIMEOUT, Source.BOOM, "Boom rod sensor: no accepted measurement")
+    SENSOR_TIMEOUT_ARM = (520202, 9, FaultKind.TIMEOUT, Source.ARM, "Arm rod sensor: no accepted measurement")
+    SENSOR_TIMEOUT_STAND = (520203, 9, FaultKind.TIMEOUT, Source.STAND, "Stand rod sensor: no accepted measurement")
+    CHECKSUM_JOYSTICK = (520210, 2, FaultKind.CHECKSUM, Source.JOYSTICK, "Joystick message checksum errors")
+    CHECKSUM_BOOM = (520211, 2, FaultKind.CHECKSUM, Source.BOOM, "Boom sensor message checksum errors")
+    CHECKSUM_ARM = (520212, 2, FaultKind.CHECKSUM, Source.ARM, "Arm sensor message checksum errors")
+    CHECKSUM_STAND = (520213, 2, FaultKind.CHECKSUM, Source.STAND, "Stand sensor message checksum errors")
+    COUNTER_JOYSTICK = (520220, 9, FaultKind.COUNTER, Source.JOYSTICK, "Joystick message counter repeated or skipped")
+    COUNTER_BOOM = (520221, 9, FaultKind.COUNTER, Source.BOOM, "Boom sensor message counter repeated or skipped")
+    COUNTER_ARM = (520222, 9, FaultKind.COUNTER, Source.ARM, "Arm sensor message counter repeated or skipped")
+    COUNTER_STAND = (520223, 9, FaultKind.COUNTER, Source.STAND, "Stand sensor message counter repeated or skipped")
+    WRONG_LENGTH_JOYSTICK = (520230, 2, FaultKind.WRONG_LENGTH, Source.JOYSTICK, "Joystick message with wrong length")
+    WRONG_LENGTH_BOOM = (520231, 2, FaultKind.WRONG_LENGTH, Source.BOOM, "Boom sensor message with wrong length")
+    WRONG_LENGTH_ARM = (520232, 2, FaultKind.WRONG_LENGTH, Source.ARM, "Arm sensor message with wrong length")
+    WRONG_LENGTH_STAND = (520233, 2, FaultKind.WRONG_LENGTH, Source.STAND, "Stand sensor message with wrong length")
+    OUT_OF_RANGE_JOYSTICK = (520240, 2, FaultKind.OUT_OF_RANGE, Source.JOYSTICK, "Joystick signal outside its valid range")
+    OUT_OF_RANGE_BOOM = (520241, 2, FaultKind.OUT_OF_RANGE, Source.BOOM, "Boom sensor signal outside its valid range")
+    OUT_OF_RANGE_ARM = (520242, 2, FaultKind.OUT_OF_RANGE, Source.ARM, "Arm sensor signal outside its valid range")
+    OUT_OF_RANGE_STAND = (520243, 2, FaultKind.OUT_OF_RANGE, Source.STAND, "Stand sensor signal outside its valid range")
+    JOYSTICK_NOT_AVAILABLE = (520250, 31, FaultKind.NOT_AVAILABLE, Source.JOYSTICK, "Joystick reports position not available (1023)")
+    SENSOR_NOT_AVAILABLE_BOOM = (520251, 31, FaultKind.NOT_AVAILABLE, Source.BOOM, "Boom sensor reports not available")
+    SENSOR_NOT_AVAILABLE_ARM = (520252, 31, FaultKind.NOT_AVAILABLE, Source.ARM, "Arm sensor reports not available")
+    SENSOR_NOT_AVAILABLE_STAND = (520253, 31, FaultKind.NOT_AVAILABLE, Source.STAND, "Stand sensor reports not available")
+    JOYSTICK_ERROR = (520260, 19, FaultKind.DEVICE_ERROR, Source.JOYSTICK, "Joystick reports an error (1022 or status error)")
+    SENSOR_INNOVATION_BOOM = (520271, 2, FaultKind.INNOVATION, Source.BOOM, "Boom rod reading inconsistent with its motion")
+    SENSOR_INNOVATION_ARM = (520272, 2, FaultKind.INNOVATION, Source.ARM, "Arm rod reading inconsistent with its motion")
+    SENSOR_INNOVATION_STAND = (520273, 2, FaultKind.INNOVATION, Source.STAND, "Stand rod reading inconsistent with its motion")
+    ROD_OUT_OF_STROKE_BOOM = (520281, 13, FaultKind.OUT_OF_STROKE, Source.BOOM, "Boom rod position outside the cylinder stroke")
+    ROD_OUT_OF_STROKE_ARM = (520282, 13, FaultKind.OUT_OF_STROKE, Source.ARM, "Arm rod position outside the cylinder stroke")
+    ROD_OUT_OF_STROKE_STAND = (520283, 13, FaultKind.OUT_OF_STROKE, Source.STAND, "Stand rod position outside the cylinder stroke")
+    NOT_RESPONDING_BOOM = (520291, 7, FaultKind.NOT_RESPONDING, Source.BOOM, "Boom cylinder does not follow its valve command")
+    NOT_RESPONDING_ARM = (520292, 7, FaultKind.NOT_RESPONDING, Source.ARM, "Arm cylinder does not follow its valve command")
+    NOT_RESPONDING_STAND = (520293, 7, FaultKind.NOT_RESPONDING, Source.STAND, "Stand cylinder does not follow its valve command")
+    NOT_FINITE = (520300, 2, FaultKind.NOT_FINITE, None, "NaN or infinity in inputs or computed commands")
+    COMPUTE = (520301, 14, FaultKind.COMPUTE, None, "Coordinator exception or kinematic singularity")
+    CONFIG = (520302, 13, FaultKind.CONFIG, None, "Invalid configuration or limits")
+
+    def __init__(self, spn: int, fmi: int, kind: FaultKind, source: Source | None, text: str) -> None:
+        self.spn = spn
+        self.fmi = fmi
+        self.kind = kind
+        self.source = source
+        self.text = text
+
+
+_FAULT_BY_KIND_SOURCE: dict[tuple[FaultKind, Source | None], Fault] = {(f.kind, f.source): f for f in Fault}
+
+
+def fault_for(kind: FaultKind, source: Source | None = None) -> Fault:
+    """The Fault of a failure class at a source (KeyError if that pair does not exist)."""
+    return _FAULT_BY_KIND_SOURCE[(kind, source)]
+
+
+_EVENT_FAULT_KIND = {
+    EventKind.BAD_CHECKSUM: FaultKind.CHECKSUM,
+    EventKind.BAD_COUNTER: FaultKind.COUNTER,
+    EventKind.WRONG_LENGTH: FaultKind.WRONG_LENGTH,
+    EventKind.OUT_OF_RANGE: FaultKind.OUT_OF_RANGE,
+    EventKind.NOT_AVAILABLE: FaultKind.NOT_AVAILABLE,
+}
+_COUNTED = (EventKind.BAD_CHECKSUM, EventKind.BAD_COUNTER)
+_IMMEDIATE = (EventKind.WRONG_LENGTH, EventKind.OUT_OF_RANGE, EventKind.NOT_AVAILABLE)
+
+
+class Recommendation(IntEnum):
+    """What the cab display asks of the operator."""
+
+    NONE = 0
+    WAIT_FOR_INPUTS = 1
+    RELEASE_TO_NEUTRAL = 2
+    PRESS_ENABLE = 3
+    FAULT = 4
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Supervisor thresholds, stated as data."""
+
+    joystick_timeout_s: float = 0.060
+    """3 missed periods of the 20 ms joystick message."""
+    sensor_timeout_s: float = 0.050
+    """5 missed periods of the 10 ms sensor messages (age of the last accepted measurement)."""
+    startup_timeout_s: float = 2.0
+    """After boot, sources still silent after this long raise their faults."""
+    integrity_count_up: int = 1
+    """Checksum/counter error counter increment per bad frame."""
+    integrity_count_down: int = 1
+    """Decrement per good frame (floor 0)."""
+    integrity_fault_threshold: int = 5
+    """Counter value that raises the CHECKSUM/COUNTER fault."""
+    integrity_count_max: int = 5
+    """Counter saturation: recovery needs at most this many good frames."""
+    occurrence_count_max: int = OCCURRENCE_COUNT_MAX
+
+
+def limits_valid(limits: Limits) -> bool:
+    """True if every threshold is finite, positive and mutually consistent."""
+    times = (limits.joystick_timeout_s, limits.sensor_timeout_s, limits.startup_timeout_s)
+    return (all(math.isfinite(t) and t > 0.0 for t in times)
+            and limits.integrity_count_up >= 1 and limits.integrity_count_down >= 1
+            and 1 <= limits.integrity_fault_threshold <= limits.integrity_count_max
+            and 1 <= limits.occurrence_count_max <= OCCURRENCE_COUNT_MAX)
+
+
+@dataclass(frozen=True)
+class JoystickInput:
+    """Latest joystick frame as decoded by the gateway; age_s None until the first frame."""
+
+    age_s: float | None = None
+    error: bool = False
+    not_available: bool = False
+    neutral: bool = True
+    enable_pressed: bool = False
+    mode_toggle_pressed: bool = False
+
+
+@dataclass(frozen=True)
+class SensorInput:
+    """One cylinder's estimator outputs; age_s (of the last accepted measurement) None until one."""
+
+    age_s: float | None = None
+    innovation_fault: bool = False
+    in_stroke: bool = True
+    responding: bool = True
+    """False when the coordinator sees the rod not following its valve command (plausibility)."""
+
+
+@dataclass(frozen=True)
+class IntegrityEvent:
+    """The integrity-check verdict on one frame received since the last cycle."""
+
+    source: Source
+    kind: EventKind
+
+
+@dataclass(frozen=True)
+class CycleInputs:
+    """Everything the supervisor looks at in one cycle; sensors ordered as CYLINDERS."""
+
+    now_s: float
+    joystick: JoystickInput = JoystickInput()
+    sensors: tuple[SensorInput, SensorInput, SensorInput] = (SensorInput(), SensorInput(), SensorInput())
+    events: tuple[IntegrityEvent, ...] = ()
+    command_finite: bool = True
+    compute_ok: bool = True
+    config_ok: bool = True
+
+    def __post_init__(self) -> None:
+        if len(self.sensors) != len(CYLINDERS):
+            raise ValueError(f"{len(CYLINDERS)} sensor inputs expected, got {len(self.sensors)}")
+
+
+@dataclass(frozen=True)
+class Lamps:
+    """DM1 lamp status: amber while any fault is active, red while its cause is still present."""
+
+    amber_warning: bool = False
+    red_stop: bool = False
+
+
+def _zero_counts() -> dict[tuple[Source, EventKind], int]:
+    return {(s, k): 0 for s in Source for k in _COUNTED}
+
+
+@dataclass(frozen=True)
+class SupervisorState:
+    """Everything the supervisor remembers between cycles."""
+
+    state: State = State.INIT
+    active: frozenset[Fault] = frozenset()
+    occurrences: Mapping[Fault, int] = field(default_factory=dict)
+    error_counts: Mapping[tuple[Source, EventKind], int] = field(default_factory=_zero_counts)
+    pending: frozenset[Fault] = frozenset()
+    seen: frozenset[Source] = frozenset()
+    boot_s: float | None = None
+    enable_prev: bool = True
+    toggle_prev: bool = True
+    rest_seen: bool = False
+    reset_armed: bool = False
+    dm1_prev: tuple[tuple[tuple[int, int, int], ...], Lamps] = ((), Lamps())
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The supervisor's verdict for this cycle."""
+
+    state: State
+    motion_allowed: bool
+    active_faults: frozenset[Fault]
+    present_faults: frozenset[Fault]
+    recommendation: Recommendation
+    dm1_changed: bool
+    dtcs: tuple[tuple[int, int, int], ...]
+    lamps: Lamps
+    error_counts: Mapping[tuple[Source, EventKind], int]
+    occurrence_counts: Mapping[Fault, int]
+    reset_estimators: bool
+    """Re-initialise each estimator at its latest received measurement, stamped with that frame's time."""
+    toggle_mode: bool
+    """Switch the joystick mode now (only in READY, on the toggle's rising edge)."""
+
+
+def dm1_dtcs(active_faults: frozenset[Fault] | set[Fault],
+             occurrence_counts: Mapping[Fault, int]) -> list[tuple[int, int, int]]:
+    """Active DTCs as (SPN, FMI, occurrence count ≤ 126), sorted by SPN."""
+    return [(f.spn, f.fmi, max(0, min(OCCURRENCE_COUNT_MAX, occurrence_counts.get(f, 0))))
+            for f in sorted(active_faults, key=lambda f: f.spn)]
+
+
+def dm1_lamps(active_faults: frozenset[Fault] | set[Fault],
+              present_faults: frozenset[Fault] | set[Fault]) -> Lamps:
+    """Amber: a fault is active (latched). Red: an active fault's cause is still present."""
+    return Lamps(amber_warning=bool(active_faults), red_stop=bool(set(active_faults) & set(present_faults)))
+
+
+def _finite(value: float | None) -> bool:
+    return value is None or math.isfinite(value)
+
+
+def _stale(age_s: float | None, timeout_s: float) -> bool:
+    """Too old or missing; NaN counts as stale."""
+    return age_s is None or not age_s <= timeout_s
+
+
+def _integrity(state: SupervisorState, events: tuple[IntegrityEvent, ...], limits: Limits
+               ) -> tuple[dict[tuple[Source, EventKind], int], frozenset[Fault], set[Fault]]:
+    """Run the frame verdicts through the up/down counters and immediate latches."""
+    counts = dict(state.error_counts)
+    peak = dict(counts)
+    pending = set(state.pending)
+    hits: set[Fault] = set()
+    for ev in events:
+        if ev.kind == EventKind.GOOD:
+            for k in _COUNTED:
+                counts[(ev.source, k)] = max(0, counts[(ev.source, k)] - limits.integrity_count_down)
+            pending = {f for f in pending if f.source != ev.source}
+        elif ev.kind in _COUNTED:
+            key = (ev.source, ev.kind)
+            counts[key] = min(limits.integrity_count_max, counts[key] + limits.integrity_count_up)
+            peak[key] = max(peak[key], counts[key])
+        else:
+            f = fault_for(_EVENT_FAULT_KIND[ev.kind], ev.source)
+            pending.add(f)
+            hits.add(f)
+    present = set(hits | pending)
+    for (source, kind), n in counts.items():
+        f = fault_for(_EVENT_FAULT_KIND[kind], source)
+        if peak[(source, kind)] >= limits.integrity_fault_threshold or (f in state.active and n > 0):
+            present.add(f)
+    return counts, frozenset(pending), present
+
+
+def _conditions(state: SupervisorState, inputs: CycleInputs, limits: Limits, startup_over: bool,
+                joystick_present: bool) -> tuple[set[Fault], dict, frozenset[Fault]]:
+    """All fault conditions present this cycle, before boot-silence filtering."""
+    present: set[Fault] = set()
+    js = inputs.joystick
+    floats = [inputs.now_s, js.age_s] + [s.age_s for s in inputs.sensors]
+    if not all(_finite(v) for v in floats) or not inputs.command_finite:
+        present.add(Fault.NOT_FINITE)
+    if not inputs.compute_ok:
+        present.add(Fault.COMPUTE)
+    if not inputs.config_ok or not limits_valid(limits):
+        present.add(Fault.CONFIG)
+    if _stale(js.age_s, limits.joystick_timeout_s) and (joystick_present or startup_over):
+        present.add(Fault.JOYSTICK_TIMEOUT)
+    if js.age_s is not None and js.error:
+        present.add(Fault.JOYSTICK_ERROR)
+    if js.age_s is not None and js.not_available:
+        present.add(Fault.JOYSTICK_NOT_AVAILABLE)
+    for source, s in zip(CYLINDERS, inputs.sensors):
+        if _stale(s.age_s, limits.sensor_timeout_s):
+            present.add(fault_for(FaultKind.TIMEOUT, source))
+        if s.innovation_fault:
+            present.add(fault_for(FaultKind.INNOVATION, source))
+        if s.age_s is not None and not s.in_stroke:
+            present.add(fault_for(FaultKind.OUT_OF_STROKE, source))
+        if not s.responding:
+            present.add(fault_for(FaultKind.NOT_RESPONDING, source))
+    counts, pending, integrity = _integrity(state, inputs.events, limits)
+    return present | integrity, counts, pending
+
+
+def step(state: SupervisorState, inputs: CycleInputs, limits: Limits = Limits()
+         ) -> tuple[SupervisorState, Decision]:
+    """Advance the supervisor by one cycle; pure."""
+    js = inputs.joystick
+    boot_s = state.boot_s if state.boot_s is not None else (inputs.now_s if math.isfinite(inputs.now_s) else None)
+    startup_over = (boot_s is not None and math.isfinite(inputs.now_s)
+                    and inputs.now_s - boot_s > limits.startup_timeout_s)
+    seen = set(state.seen)
+    if js.age_s is not None and not js.not_available:
+        seen.add(Source.JOYSTICK)
+    seen.update(src for src, s in zip(CYLINDERS, inputs.sensors) if s.age_s is not None)
+    present, counts, pending = _conditions(state, inputs, limits, startup_over, Source.JOYSTICK in seen)
+    if state.state == State.INIT and not startup_over:
+        present = {f for f in present if f.source is None or f.source in seen}
+
+    joystick_ok = (Source.JOYSTICK in seen and not _stale(js.age_s, limits.joystick_timeout_s)
+                   and not js.error and not js.not_available)
+    at_rest = joystick_ok and js.neutral and not js.enable_pressed
+    rising = js.enable_pressed and not state.enable_prev
+    occurrences = dict(state.occurrences)
+    active = state.active
+    rest_seen = state.rest_seen
+    reset_armed = state.reset_armed
+    new = state.state
+
+    if present:
+        for f in set(present) - active:
+            occurrences[f] = min(limits.occurrence_count_max, occurrences.get(f, 0) + 1)
+        active = active | frozenset(present)
+        if new != State.FAULT:
+            reset_armed = True
+        new = State.FAULT
+        rest_seen = False
+    elif new == State.FAULT:
+        if rest_seen and rising and joystick_ok and js.neutral:
+            new, active, rest_seen = State.READY, frozenset(), False
+        elif at_rest:
+            rest_seen = True
+    elif new == State.INIT:
+        if seen >= set(Source):
+            new = State.WAIT_NEUTRAL
+    elif new == State.WAIT_NEUTRAL:
+        if at_rest:
+            new = State.READY
+    elif new == State.READY:
+        if rising and joystick_ok and js.neutral:
+            new = State.ACTIVE
+    elif new == State.ACTIVE:
+        if not js.enable_pressed:
+            new = State.READY
+
+    reset_estimators = False
+    if new == State.FAULT:
+        if at_rest and reset_armed:
+            reset_estimators, reset_armed = True, False
+        elif not at_rest:
+            reset_armed = True
+    toggle_mode = new == State.READY and js.mode_toggle_pressed and not state.toggle_prev
+
+    present_f = frozenset(present)
+    dtcs = tuple(dm1_dtcs(active, occurrences))
+    lamps = dm1_lamps(active, present_f)
+    new_state = replace(state, state=new, active=active, occurrences=occurrences, error_counts=counts,
+                        pending=pending, seen=frozenset(seen), boot_s=boot_s,
+                        enable_prev=js.enable_pressed, toggle_prev=js.mode_toggle_pressed,
+                        rest_seen=rest_seen, reset_armed=reset_armed, dm1_prev=(dtcs, lamps))
+    decision = Decision(
+        state=new,
+        motion_allowed=new == State.ACTIVE,
+        active_faults=active,
+        present_faults=present_f,
+        recommendation=_recommend(new, present_f, rest_seen, at_rest, js),
+        dm1_changed=(dtcs, lamps) != state.dm1_prev,
+        dtcs=dtcs,
+        lamps=lamps,
+        error_counts=counts,
+        occurrence_counts=occurrences,
+        reset_estimators=reset_estimators,
+        toggle_mode=toggle_mode,
+    )
+    return new_state, decision
+
+
+def _recommend(new: State, present: frozenset[Fault], rest_seen: bool, at_rest: bool,
+               js: JoystickInput) -> Recommendation:
+    """Operator prompt for the cab display."""
+    if new == State.FAULT:
+        if present:
+            return Recommendation.FAULT
+        return Recommendation.PRESS_ENABLE if rest_seen else Recommendation.RELEASE_TO_NEUTRAL
+    if new == State.INIT:
+        return Recommendation.WAIT_FOR_INPUTS
+    if new == State.READY and at_rest:
+        return Recommendation.PRESS_ENABLE
+    if new == State.ACTIVE:
+        return Recommendation.NONE
+    return Recommendation.RELEASE_TO_NEUTRAL
+
+
+class Supervisor:
+    """Convenience holder of a SupervisorState around the pure step()."""
+
+    def __init__(self, limits: Limits = Limits()) -> None:
+        self.limits = limits
+        self.state = SupervisorState()
+
+    def step(self, inputs: CycleInputs) -> Decision:
+        """Advance one cycle and return the decision."""
+        self.state, decision = step(self.state, inputs, self.limits)
+        return decision
+
+
+def _threshold(f: Fault, limits: Limits, est: EstimatorConfig) -> str:
+    """Human-readable trigger threshold of a fault under the given limits."""
+    k = f.kind
+    if k == FaultKind.TIMEOUT:
+        t = limits.joystick_timeout_s if f.source == Source.JOYSTICK else limits.sensor_timeout_s
+        return f"age > {t * 1e3:g} ms, or not seen {limits.startup_timeout_s:g} s after boot"
+    if k in (FaultKind.CHECKSUM, FaultKind.COUNTER):
+        return (f"error counter ≥ {limits.integrity_fault_threshold} "
+                f"(+{limits.integrity_count_up} bad, −{limits.integrity_count_down} good, "
+                f"max {limits.integrity_count_max})")
+    if k == FaultKind.INNOVATION:
+        return f"{est.max_consecutive_rejections} consecutive frames with NIS > {est.nis_gate:g}"
+    return "first frame or cycle present (immediate)"
+
+
+_RECOVERY = {
+    FaultKind.TIMEOUT: "frames received again within the timeout",
+    FaultKind.CHECKSUM: "good frames count the error counter back to 0",
+    FaultKind.COUNTER: "good frames count the error counter back to 0",
+    FaultKind.WRONG_LENGTH: "next good frame from the source",
+    FaultKind.OUT_OF_RANGE: "next good frame from the source",
+    FaultKind.NOT_AVAILABLE: "next good frame from the source",
+    FaultKind.DEVICE_ERROR: "joystick frames without error",
+    FaultKind.INNOVATION: "filter reset at neutral in FAULT, then measurements accepted",
+    FaultKind.OUT_OF_STROKE: "rod position back inside the stroke",
+    FaultKind.NOT_RESPONDING: "coordinator reports the cylinder responding",
+    FaultKind.NOT_FINITE: "all inputs and commands finite",
+    FaultKind.COMPUTE: "coordinator computes without error",
+    FaultKind.CONFIG: "valid configuration loaded",
+}
+
+
+def fault_table_markdown(limits: Limits = Limits(), est: EstimatorConfig = EstimatorConfig()) -> str:
+    """Markdown table of every Fault's DTC, condition, threshold and recovery (for docs/faults.md)."""
+    lines = ["| SPN | FMI | Name | Condition | Threshold | Recovers when (then neutral, enable → READY) |",
+             "|---:|---:|---|---|---|---|"]
+    for f in sorted(Fault, key=lambda f: f.spn):
+        lines.append(f"| {f.spn} | {f.fmi} | {f.name} | {f.text} | {_threshold(f, limits, est)} "
+                     f"| {_RECOVERY[f.kind]} |")
+    return "\n".join(lines) + "\n"
+
+
+DOC_BEGIN = "<!-- BEGIN fault_table_markdown() -->\n"
+DOC_END = "<!-- END fault_table_markdown() -->"
+
+
+def refresh_fault_doc(doc: str) -> str:
+    """Return doc with the text between the markers replaced by the current table."""
+    head, rest = doc.split(DOC_BEGIN, 1)
+    _, tail = rest.split(DOC_END, 1)
+    return head + DOC_BEGIN + fault_table_markdown() + DOC_END + tail
