@@ -17,10 +17,11 @@ import math
 from dataclasses import dataclass, field, replace
 
 from .kinematics import modes
-from .kinematics.cylinders import joint_angles_from_lengths, lever_arms_m
+from .kinematics.cylinders import joint_angles_from_lengths, lever_arms_m, rod_velocities_m_s
 from .kinematics.evaluate import Evaluation, evaluate_joints
 from .kinematics.geometry import Machine
-from .valve import ValveCharacteristic, flow_for_velocity_l_min, machine_valves, velocity_for_flow_m_s
+from .kinematics.rates import link_rates
+from .valve import M3_S_TO_L_MIN, ValveCharacteristic, machine_valves, velocity_for_flow_m_s
 
 NEUTRAL: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -151,8 +152,12 @@ class Coordinator:
     config: CoordinatorConfig = CoordinatorConfig()
     valves: tuple[ValveCharacteristic, ValveCharacteristic, ValveCharacteristic] | None = None
 
+    def __post_init__(self) -> None:
+        if self.valves is None:
+            object.__setattr__(self, "valves", machine_valves(self.machine))
+
     def _valves(self) -> tuple[ValveCharacteristic, ...]:
-        return self.valves if self.valves is not None else machine_valves(self.machine)
+        return self.valves  # type: ignore[return-value]
 
     def max_speed_m_s(self, diverter: bool) -> float:
         """CGD speed at full deflection in the active speed mode (Table 1: 0.39 / 0.67 m/s)."""
@@ -233,12 +238,17 @@ class Coordinator:
 
     def coordinated(self, state: CoordinatorState, pose: Pose, command: Command, dt_s: float,
                     diverter: bool) -> tuple[CoordinatorState, Output]:
-        """One cycle of coordinated (CGD) control."""
+        """One cycle of coordinated (CGD) control.
+
+        The kinematic layer runs once, at the measured pose for the operator's wanted velocity (steady phase):
+        that prediction sets the acceleration cap and every unfavourable-mode flag the cab sees. The command
+        itself only needs rod velocities, from the link rates through the lever arms.
+        """
         cfg = self.config
         vmax = self.max_speed_m_s(diverter)
         want_vx = shape_axis(command.y, cfg.deadband, cfg.expo) * vmax
         want_vy = shape_axis(command.x, cfg.deadband, cfg.expo) * vmax
-        steady = _steady_eval(self.machine, pose, want_vx, want_vy)
+        steady = _steady_eval(self.machine, pose, want_vx, want_vy, self.pump_capacity_l_min(diverter))
         caps = {
             "accel": self.accel_cap(steady) if (want_vx or want_vy) else 1.0,
             "singularity": self.singularity_cap(float(steady.condition)),
@@ -257,17 +267,15 @@ class Coordinator:
         att_err = att_ref - pose.cgd_rad
         att_err = 0.0 if abs(att_err) < cfg.attitude_deadband_rad else att_err
         att_rate = max(-cfg.attitude_max_rad_s, min(cfg.attitude_max_rad_s, cfg.attitude_gain_1_s * att_err))
-        ev = evaluate_joints(self.machine, pose.theta1, pose.theta2, vx, vy + hold, ax, ay,
-                             cgd_rad=pose.cgd_rad, cgd_omega=att_rate,
-                             pump_capacity_l_min=self.pump_capacity_l_min(diverter),
-                             measured_rod_velocity_m_s=pose.rod_velocity_m_s)
-        rods = tuple(float(v) for v in ev.cylinders.velocity_m_s)
+        rates = link_rates(self.machine, pose.theta1, pose.theta2, vx, vy + hold)
+        rods = tuple(float(v) for v in rod_velocities_m_s(self.machine, pose.theta1, pose.theta2, rates.omega1,
+                                                          rates.omega2, pose.cgd_rad, att_rate))
         stroke = self.stroke_cap(pose, rods)
         if stroke < 1.0:
             caps["stroke"] = stroke
             rods = tuple(v * stroke for v in rods)
         spools, rods, pump_scale = self._to_spools(rods, diverter)
-        flags = int(ev.flags.bits()) | int(steady.flags.bits()) & int(modes.Mode.ROD_ACCEL)
+        flags = int(steady.flags.bits())
         scale = stroke * pump_scale
         new_state = CoordinatorState(vx * scale, vy * scale, ax, ay, line_y, integral, att_ref)
         cap_total = min([1.0] + list(caps.values())) * pump_scale
@@ -320,8 +328,9 @@ class Coordinator:
 
     def _to_spools(self, rods: tuple[float, ...], diverter: bool) -> tuple[tuple[float, float, float], tuple[float, ...], float]:
         """Rod velocities -> flows -> one common pump scale -> spools through each section's characteristic."""
-        flows = [flow_for_velocity_l_min(c, v) for c, v in zip(self.machine.cylinders, rods)]
-        total = sum(abs(q) for q in flows)
+        flows = [(piston if v >= 0.0 else annulus) * v * M3_S_TO_L_MIN
+                 for (piston, annulus), v in zip(self.machine.areas_m2, rods)]
+        total = abs(flows[0]) + abs(flows[1]) + abs(flows[2])
         cap = self.pump_capacity_l_min(diverter)
         scale = 1.0
         for q, valve in zip(flows, self._valves()):
@@ -333,9 +342,11 @@ class Coordinator:
         return spools, tuple(r * scale for r in rods), scale  # type: ignore[return-value]
 
 
-def _steady_eval(machine: Machine, pose: Pose, vx: float, vy: float) -> Evaluation:
-    """The kinematic layer at the measured pose for a steady CGD velocity (the accel cap's prediction)."""
-    return evaluate_joints(machine, pose.theta1, pose.theta2, vx, vy, cgd_rad=pose.cgd_rad)
+def _steady_eval(machine: Machine, pose: Pose, vx: float, vy: float,
+                 pump_capacity_l_min: float | None = None) -> Evaluation:
+    """The kinematic layer at the measured pose for a steady CGD velocity: the caps' prediction and the flags."""
+    return evaluate_joints(machine, pose.theta1, pose.theta2, vx, vy, cgd_rad=pose.cgd_rad,
+                           pump_capacity_l_min=pump_capacity_l_min, measured_rod_velocity_m_s=pose.rod_velocity_m_s)
 
 
 def reset(state: CoordinatorState) -> CoordinatorState:

@@ -91,6 +91,7 @@ class GatewayCore:
         self.counters = {r: 0 for r in RejectReason}
         self.estimators = [CylinderEstimator(cfg.estimator) for _ in range(3)]
         self.counter_checks = [CounterCheck() for _ in range(3)]
+        self.last_sensor: list[tuple[float, float] | None] = [None, None, None]
         self.supervisor = safety.SupervisorState()
         self.co_state = co.CoordinatorState()
         self.mode = ActiveMode.COORDINATED
@@ -145,6 +146,7 @@ class GatewayCore:
         est = self.estimators[i]
         if not math.isfinite(d.rod_m):
             return safety.IntegrityEvent(source, safety.EventKind.OUT_OF_RANGE)
+        self.last_sensor[i] = (d.rod_m, now_s)
         if not est.initialised:
             est.reset(d.rod_m, now_s)
         else:
@@ -219,11 +221,11 @@ class GatewayCore:
         inputs = self._inputs(now_s, events, finite, compute_ok)
         self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
         if decision.reset_estimators:
-            for est in self.estimators:
-                if est.initialised:
-                    est.reset(est.rod_m, now_s)
-                for c in self.counter_checks:
-                    c.reset()
+            for est, last in zip(self.estimators, self.last_sensor):
+                if last is not None:
+                    est.reset(last[0], last[1])
+            for c in self.counter_checks:
+                c.reset()
         if decision.toggle_mode:
             self.mode = ActiveMode.MANUAL if self.mode == ActiveMode.COORDINATED else ActiveMode.COORDINATED
         moving = decision.motion_allowed and out is not None and finite

@@ -77,6 +77,11 @@ def process_noise(dt_s: float, accel_psd_m2_s3: float) -> np.ndarray:
                                        [dt_s**2 / 2.0, dt_s]])
 
 
+def _inv_1x1(s: np.ndarray) -> np.ndarray:
+    """Inverse of the 1x1 innovation covariance; filterpy's `inv` hook, 5x cheaper than np.linalg.inv here."""
+    return 1.0 / s
+
+
 class CylinderEstimator:
     """Kalman filter of one rod's position and velocity with NIS gating and fault latching."""
 
@@ -85,6 +90,7 @@ class CylinderEstimator:
         self._kf = KalmanFilter(dim_x=2, dim_z=1)
         self._kf.H = np.array([[1.0, 0.0]])
         self._kf.R = np.array([[config.measurement_std_m**2]])
+        self._kf.inv = _inv_1x1
         self._model_dt_s = config.dt_s
         self._F = transition(config.dt_s)
         self._Q = process_noise(config.dt_s, config.accel_psd_m2_s3)

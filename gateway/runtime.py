@@ -3,6 +3,10 @@
 `run_realtime` is what `gateway run` does on a machine: a fixed cycle on time.monotonic(), every received
 frame drained with non-blocking recv (one thread, so no receive thread to lose and no GIL contention),
 every frame in and out written to a python-can log (.log candump text, .blf, .asc) when asked.
+
+On SocketCAN the fixed-rate GatewayStatus, GatewayCounters and single-frame DM1 go through the kernel's
+broadcast manager (`BcmPeriodic`, below: why, and why the valve setpoints do not); on every other
+interface, and with LP19_GATEWAY_BCM=0, every frame is sent by the loop as before.
 """
 
 from __future__ import annotations
@@ -97,6 +101,8 @@ class LoopStats:
     frames_out: int = 0
     send_errors: int = 0
     periods_s: list[float] = field(default_factory=list)
+    bcm_frames: int = 0
+    """Frames the kernel's broadcast manager sent for us (seen as their loopback; counted in frames_out too)."""
 
     def period_summary(self) -> dict[str, float]:
         """Mean, standard deviation and worst cycle period (s)."""
@@ -118,49 +124,228 @@ def send_frames(bus: can.BusABC, frames: list[Frame], stats: LoopStats) -> None:
             stats.send_errors += 1
 
 
+BCM_ENV = "LP19_GATEWAY_BCM"
+"""0: never use the broadcast manager; 1: always (fails off SocketCAN); unset/auto: on SocketCAN only."""
+BCM_LEASE_PERIODS = 3
+"""Frames the kernel may still send for a BCM task after the loop last renewed it (a hung process goes silent)."""
+
+
+class BcmPeriodic:
+    """Kernel-timed fixed-rate frames (SocketCAN broadcast manager) with a lease, for status, counters and DM1.
+
+    Decision (see deploy/hil/README.md, "Broadcast manager"):
+
+    * **GatewayStatus (100 ms), GatewayCounters (1 s) and the single-frame DM1 (1 s)** are BCM tasks
+      (`bus.send_periodic`, python-can's BCM-backed CyclicSendTask). The kernel's hrtimer sends them at the
+      exact period whatever the Python loop's jitter. Each time GatewayCore.step emits one of them, its new
+      data goes to the kernel with TX_SETUP + SETTIMER only: the data and the repeat count are renewed, the
+      timer's phase is left alone, so the period on the bus stays the kernel's.
+    * **Lease, not forever:** every task runs with count = BCM_LEASE_PERIODS, ival1 = period, ival2 = 0, so
+      the kernel sends at most that many more frames after the last renewal and then stops. A gateway that
+      hangs but stays alive (SIGSTOP, a stuck loop) stops announcing a stale ACTIVE state and a stale DTC
+      list within 3 periods instead of lying to the display for ever; a gateway process that dies has its
+      BCM socket closed by the kernel, which deletes the tasks at once. If the loop was so late that the
+      lease may have run out, the next update restarts the timer (STARTTIMER, which also sends at once).
+    * **A DM1 whose content changed** is restarted with STARTTIMER, i.e. sent at once (J1939-73: DM1 on
+      change) and the 1 s period counted from then, as GatewayCore schedules it. While two or more DTCs need
+      TP BAM, the single-frame task is deleted (the kernel must not repeat a DM1 that is no longer true)
+      and the BAM frames go out from the loop as GatewayCore times them.
+    * **The valve setpoints (10 ms) are NOT BCM tasks.** Each carries a fresh rolling counter and CRC and is
+      the decision of one cycle. A kernel repeat of the last frame is either a replay (same counter: a
+      conforming valve controller rejects it, so it gains nothing) or, on a valve controller that does not
+      check the counter, a moving command kept alive by a process that no longer computes: exactly what
+      the 100 ms setpoint timeout of deploy/VALVE_CONTRACT.md exists to catch, and a BCM repeat would
+      defeat it. A pre-built tail of neutral frames would turn every late cycle into a neutral pulse and
+      a counter clash (a jerk) and make a hung gateway look alive. So the loop sends them, and when it
+      stops, they stop, and the valve controller's own timeout takes the valves to neutral.
+
+    The gateway's own raw socket receives what the BCM socket sends (loopback between sockets): those
+    echoes are recognised here (same id, data we gave the kernel), kept out of GatewayCore, counted as
+    sent and written to the frame log as Tx at the cycle that sees them.
+    """
+
+    def __init__(self, bus: can.BusABC, periods_s: dict[int, float], dm1_id: int, bam_ids: tuple[int, ...],
+                 lease_periods: int = BCM_LEASE_PERIODS) -> None:
+        from can.interfaces.socketcan import constants as bcm_c
+        from can.interfaces.socketcan import socketcan as bcm_s
+
+        self._c, self._s = bcm_c, bcm_s
+        self.bus = bus
+        self.periods_s = dict(periods_s)
+        self.dm1_id = dm1_id
+        self.bam_ids = frozenset(bam_ids)
+        self.lease = lease_periods
+        self.tasks: dict[int, can.broadcastmanager.CyclicSendTaskABC] = {}
+        self.data: dict[int, bytes] = {}
+        self.renewed_s: dict[int, float] = {}
+        self.recent: dict[int, tuple[bytes, ...]] = {}
+        """Data the kernel may be sending or have sent lately, per id (to recognise the loopback echoes)."""
+
+    def owns(self, frame: Frame) -> bool:
+        """True for frames this sender takes over (the periodic ids; the BAM ids only stop the DM1 task)."""
+        return frame.arbitration_id in self.periods_s
+
+    def is_echo(self, arbitration_id: int, data: bytes) -> bool:
+        """True when a received frame is the loopback of a frame the kernel sent for one of our tasks."""
+        recent = self.recent.get(arbitration_id)
+        return recent is not None and data in recent
+
+    def _message(self, frame: Frame) -> can.Message:
+        return can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=True)
+
+    def _setup(self, task: can.broadcastmanager.CyclicSendTaskABC, frame: Frame, period_s: float,
+               start: bool) -> None:
+        """TX_SETUP: new data, count = lease, ival1 = period, ival2 = 0; STARTTIMER (send now) only if start."""
+        c, s = self._c, self._s
+        flags = c.SETTIMER | (c.STARTTIMER if start else 0)
+        sec = int(period_s)
+        usec = int(round((period_s - sec) * 1e6))
+        header = s.build_bcm_header(c.CAN_BCM_TX_SETUP, flags, self.lease, sec, usec, 0, 0,
+                                    task.task_id, 1)  # type: ignore[attr-defined]
+        s.send_bcm(task.bcm_socket, header + s.build_can_frame(self._message(frame)))  # type: ignore[attr-defined]
+
+    def _remember(self, arbitration_id: int, data: bytes) -> None:
+        self.recent[arbitration_id] = (data, *self.recent.get(arbitration_id, ())[:2])
+
+    def submit(self, now_s: float, frame: Frame) -> None:
+        """Hand one periodic frame (as GatewayCore emitted it) to the kernel; may raise can.CanError."""
+        fid = frame.arbitration_id
+        period = self.periods_s[fid]
+        self._remember(fid, frame.data)
+        task = self.tasks.get(fid)
+        if task is None:
+            # python-can: TX_SETUP with SETTIMER|STARTTIMER (sent at once), count, ival1 = period, ival2 = 0
+            self.tasks[fid] = self.bus.send_periodic(self._message(frame), period,
+                                                     duration=(self.lease + 0.5) * period)
+        else:
+            changed_dm1 = fid == self.dm1_id and frame.data != self.data.get(fid)
+            lapsed = now_s - self.renewed_s.get(fid, now_s) >= (self.lease - 1) * period
+            self._setup(task, frame, period, start=changed_dm1 or lapsed)
+        self.data[fid] = frame.data
+        self.renewed_s[fid] = now_s
+
+    def bam_started(self) -> None:
+        """DM1 went multi-frame: stop the single-frame DM1 task (it would repeat a DM1 that is no longer true)."""
+        self.stop_task(self.dm1_id)
+
+    def stop_task(self, arbitration_id: int) -> None:
+        """Delete one task in the kernel (TX_DELETE)."""
+        task = self.tasks.pop(arbitration_id, None)
+        self.data.pop(arbitration_id, None)
+        if task is not None:
+            try:
+                task.stop()
+            except can.CanError:
+                pass
+
+    def stop(self) -> None:
+        """Delete every task (the kernel also does this when the process's BCM socket closes)."""
+        for fid in list(self.tasks):
+            self.stop_task(fid)
+
+
+def bcm_wanted(bus: can.BusABC, setting: str | None = None) -> bool:
+    """Whether to use the broadcast manager: LP19_GATEWAY_BCM=0/1, else only when the bus is SocketCAN."""
+    value = (os.environ.get(BCM_ENV, "auto") if setting is None else setting).strip().lower()
+    if value in ("0", "no", "off", "false"):
+        return False
+    is_socketcan = type(bus).__name__ == "SocketcanBus"
+    if value in ("1", "yes", "on", "true"):
+        if not is_socketcan:
+            raise InputError(BCM_ENV, None, f"the broadcast manager needs SocketCAN, not {type(bus).__name__}")
+        return True
+    return is_socketcan
+
+
+def make_bcm(core: GatewayCore, bus: can.BusABC) -> BcmPeriodic:
+    """The broadcast-manager sender for this core's status, counters and DM1 ids and periods."""
+    ids, lp = core.db.ids, core.config.loop
+    return BcmPeriodic(bus, {ids["GatewayStatus"]: lp.status_period_s, ids["GatewayCounters"]: lp.counters_period_s,
+                             ids["DM1"]: lp.dm1_period_s}, dm1_id=ids["DM1"],
+                       bam_ids=(ids["TP_CM_BAM"], ids["TP_DT"]))
+
+
+def send_cycle(bus: can.BusABC, frames: list[Frame], stats: LoopStats, now_s: float,
+               bcm: BcmPeriodic | None) -> list[Frame]:
+    """Send one cycle's frames in order: periodic ones to the BCM, the rest directly; returns the direct ones."""
+    if bcm is None:
+        send_frames(bus, frames, stats)
+        return frames
+    direct: list[Frame] = []
+    for f in frames:
+        if bcm.owns(f):
+            try:
+                bcm.submit(now_s, f)
+            except can.CanError:
+                stats.send_errors += 1
+            continue
+        if f.arbitration_id in bcm.bam_ids:
+            bcm.bam_started()
+        send_frames(bus, [f], stats)
+        direct.append(f)
+    return direct
+
+
 def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = None,
                  duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False,
                  on_cycle: Callable[[GatewayCore], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic, keep_periods: int = 100_000) -> LoopStats:
-    """Run the gateway at its fixed cycle until duration_s has passed or should_stop() is true."""
+                 clock: Callable[[], float] = time.monotonic, keep_periods: int = 100_000,
+                 bcm: bool | None = None) -> LoopStats:
+    """Run the gateway at its fixed cycle until duration_s has passed or should_stop() is true.
+
+    bcm: None decides by bcm_wanted() (SocketCAN and LP19_GATEWAY_BCM); True/False force it.
+    """
     cycle = core.config.loop.cycle_s
     stats = LoopStats()
+    use_bcm = bcm_wanted(bus) if bcm is None else bcm
+    periodic = make_bcm(core, bus) if use_bcm else None
     systemd = SystemdNotifier()
     systemd.notify("READY=1")
     start = clock()
     deadline = start
     last = None
-    while not should_stop() and (duration_s is None or clock() - start < duration_s):
-        now = clock()
-        if last is not None and len(stats.periods_s) < keep_periods:
-            stats.periods_s.append(now - last)
-        last = now
-        received = []
-        while True:
-            msg = bus.recv(timeout=0.0)
-            if msg is None:
-                break
-            if msg.is_error_frame or msg.is_remote_frame:
-                continue
-            received.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+    try:
+        while not should_stop() and (duration_s is None or clock() - start < duration_s):
+            now = clock()
+            if last is not None and len(stats.periods_s) < keep_periods:
+                stats.periods_s.append(now - last)
+            last = now
+            received = []
+            while True:
+                msg = bus.recv(timeout=0.0)
+                if msg is None:
+                    break
+                if msg.is_error_frame or msg.is_remote_frame:
+                    continue
+                if periodic is not None and msg.is_extended_id and periodic.is_echo(msg.arbitration_id,
+                                                                                     bytes(msg.data)):
+                    stats.bcm_frames += 1
+                    stats.frames_out += 1
+                    if log is not None:
+                        log.write(now, msg.arbitration_id, bytes(msg.data), True, False)
+                    continue
+                received.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+                if log is not None:
+                    log.write(now, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, True)
+            stats.frames_in += len(received)
+            out = core.step(now, received)
+            sent = send_cycle(bus, out, stats, now, periodic)
             if log is not None:
-                log.write(now, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, True)
-        stats.frames_in += len(received)
-        out = core.step(now, received)
-        send_frames(bus, out, stats)
-        if log is not None:
-            for f in out:
-                log.write(now, f.arbitration_id, f.data, True, False)
-        stats.cycles += 1
-        if stats.cycles % 20 == 0:
-            systemd.notify("WATCHDOG=1")
-        if on_cycle is not None:
-            on_cycle(core)
-        deadline += cycle
-        pause = deadline - clock()
-        if pause > 0:
-            time.sleep(pause)
-        elif pause < -cycle:
-            stats.overruns += 1
-            deadline = clock()
+                for f in sent:
+                    log.write(now, f.arbitration_id, f.data, True, False)
+            stats.cycles += 1
+            if stats.cycles % 20 == 0:
+                systemd.notify("WATCHDOG=1")
+            if on_cycle is not None:
+                on_cycle(core)
+            deadline += cycle
+            pause = deadline - clock()
+            if pause > 0:
+                time.sleep(pause)
+            elif pause < -cycle:
+                stats.overruns += 1
+                deadline = clock()
+    finally:
+        if periodic is not None:
+            periodic.stop()
     return stats

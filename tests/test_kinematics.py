@@ -518,3 +518,16 @@ def test_evaluate_joints_matches_evaluate_path(machine):
     np.testing.assert_allclose(ej.x_m, x, atol=1e-9)
     np.testing.assert_allclose(ej.cylinders.stack("acceleration_m_s2"), ev.cylinders.stack("acceleration_m_s2"))
     assert isinstance(ej.joints, Joints) and isinstance(ej.rates, LinkRates)
+
+
+def test_rod_velocities_through_lever_arms_equal_cylinder_motion(machine):
+    from gateway.kinematics.cylinders import rod_velocities_m_s
+    from gateway.kinematics.rates import link_rates
+
+    x = np.linspace(3.9, 7.9, 9)
+    y = np.full_like(x, machine.approach.height_m) + 0.1 * np.sin(x)
+    ev = evaluate_path(machine, x, y, 0.3 + 0 * x, -0.1 + 0 * x)
+    r = link_rates(machine, ev.joints.theta1, ev.joints.theta2, 0.3, -0.1)
+    lever = rod_velocities_m_s(machine, ev.joints.theta1, ev.joints.theta2, r.omega1, r.omega2)
+    for i in range(3):
+        np.testing.assert_allclose(lever[i], ev.cylinders.velocity_m_s[i], rtol=1e-12, atol=1e-12)

@@ -149,10 +149,8 @@ def flow_l_min(machine: Machine, velocity_m_s: Triple) -> Triple:
     Signed like the velocity (+ into the piston side, - into the rod side); its magnitude is the pump flow.
     """
     out = []
-    for c, v in zip(machine.cylinders, velocity_m_s):
-        ext = v >= 0.0
-        area = c.annulus_area_m2 + ext * (c.piston_area_m2 - c.annulus_area_m2)
-        out.append(area * v * M3_S_TO_L_MIN)
+    for (piston, annulus), v in zip(machine.areas_m2, velocity_m_s):
+        out.append((annulus + (v >= 0.0) * (piston - annulus)) * v * M3_S_TO_L_MIN)
     return tuple(out)  # type: ignore[return-value]
 
 
@@ -180,7 +178,7 @@ def joint_angles_from_lengths(machine: Machine, length_m: Triple) -> tuple[Any, 
         cosv = (rp * rp + rc * rc - length_m[i] * length_m[i]) / (2.0 * rp * rc)
         ok = abs(cosv) <= 1.0
         valid = valid & ok
-        psi = np.arccos(np.clip(cosv, -1.0, 1.0)) * machine.branch[i]
+        psi = np.arccos(np.minimum(np.maximum(cosv, -1.0), 1.0)) * machine.branch[i]
         q.append((psi + ap - ac + np.pi) % TWO_PI - np.pi)
     theta1 = q[0]
     theta2 = theta1 + q[1]
@@ -198,3 +196,13 @@ def lever_arms_m(machine: Machine, theta1, theta2, cgd_rad=None) -> Triple:
         length = np.sqrt(rp * rp + rc * rc - 2.0 * rp * rc * np.cos(psi))
         out.append(rp * rc * np.sin(psi) / length)
     return tuple(out)  # type: ignore[return-value]
+
+
+def rod_velocities_m_s(machine: Machine, theta1, theta2, omega1, omega2, cgd_rad=None, cgd_omega=0.0) -> Triple:
+    """Rod velocities from link angular velocities through the lever arms: L' = (dL/dq) q' per joint.
+
+    The same numbers as cylinder_motion's velocity (the tests check it), for the per-cycle command where
+    accelerations are not needed.
+    """
+    levers = lever_arms_m(machine, theta1, theta2, cgd_rad)
+    return (levers[0] * omega1, levers[1] * (omega2 - omega1), levers[2] * (cgd_omega - omega2))

@@ -115,12 +115,14 @@ class Machine:
     rod_local: np.ndarray = field(repr=False, compare=False, default=None)  # type: ignore[assignment]
     branch: tuple[float, float, float] = field(repr=False, compare=False, default=(1.0, 1.0, 1.0))
     triangles: tuple = field(repr=False, compare=False, default=())
+    areas_m2: tuple = field(repr=False, compare=False, default=())
 
     def __post_init__(self) -> None:
         base = np.array([c.base_local_m for c in self.cylinders], dtype=float)
         rod = np.array([c.rod_local_m for c in self.cylinders], dtype=float)
         object.__setattr__(self, "base_local", base)
         object.__setattr__(self, "rod_local", rod)
+        object.__setattr__(self, "areas_m2", tuple((c.piston_area_m2, c.annulus_area_m2) for c in self.cylinders))
         p, c = self.joint_offsets()
         object.__setattr__(self, "triangles", tuple(
             (math.hypot(*p[i]), math.atan2(p[i, 1], p[i, 0]), math.hypot(*c[i]), math.atan2(c[i, 1], c[i, 0]))

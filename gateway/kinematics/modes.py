@@ -93,17 +93,21 @@ class ModeFlags:
 
     def bits(self) -> Any:
         """The flags as the integer bit field of Mode, per sample."""
-        out = 0
-        for mode, flag in self.by_mode().items():
-            out = out + int(mode) * flag
-        return out
+        a, j, s = self.rod_accel, self.rod_jerk, self.stroke_end
+        return ((a[0] | a[1] | a[2]) * 1 + (j[0] | j[1] | j[2]) * 2 + self.max_reach * 4 + self.min_reach * 8
+                + (s[0] | s[1] | s[2]) * 16 + self.pump_flow * 32 + self.singularity * 64
+                + self.velocity_ratio * 128)
+
+
+_PRIORITY_BITS: tuple[tuple[int, Recommendation], ...] = tuple((int(m), RECOMMENDATION_OF[m]) for m in PRIORITY)
 
 
 def recommendation(bits: int) -> Recommendation:
     """The single most urgent recommendation for a set of active mode bits."""
-    for mode in PRIORITY:
-        if bits & mode:
-            return RECOMMENDATION_OF[mode]
+    bits = int(bits)
+    for bit, rec in _PRIORITY_BITS:
+        if bits & bit:
+            return rec
     return Recommendation.NONE
 
 
