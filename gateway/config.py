@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
 from .coordinator import CoordinatorConfig
-from .errors import ConfigError
+from .errors import ConfigError, read_toml
 from .estimator import EstimatorConfig
 from .safety import Limits, limits_valid
 
@@ -205,14 +204,5 @@ def load_config(path: str | Path | None = None) -> GatewayConfig:
     if path is None:
         return GatewayConfig()
     source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(source, None, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(source, None, f"cannot read: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, None, f"not valid TOML: {exc}") from None
+    data = read_toml(path)
     return parse_config(data, source)

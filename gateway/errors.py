@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
+from typing import Any
+
 
 class InputError(Exception):
     """A bad file, field, argument or frame: the message names where and what was wrong."""
@@ -22,3 +26,23 @@ class ConfigError(InputError):
 
 class WorkspaceError(ValueError):
     """A requested CGD position or motion the mechanism cannot realise (out of reach, singular)."""
+
+
+def parse_toml(text: str, source: str) -> dict[str, Any]:
+    """Parse TOML text, raising ConfigError naming the source when it is not valid TOML."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, None, f"not valid TOML: {exc}") from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read and parse a TOML file, raising ConfigError naming the file when it is missing, unreadable or bad."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(source, None, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(source, None, f"cannot read: {exc}") from None
+    return parse_toml(text, source)

@@ -15,7 +15,6 @@ The machine file (TOML) uses mm for cylinder sizes as data sheets do, and metres
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -23,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, parse_toml, read_toml
 
 CYLINDER_NAMES: tuple[str, str, str] = ("boom", "arm", "stand")
 """The three cylinders in the order every array in the kinematic layer uses."""
@@ -322,16 +321,8 @@ def load_machine(path: str | Path | None = None) -> Machine:
     if path is None:
         text = resources.files(__package__).joinpath(DEFAULT_MACHINE_FILE).read_text(encoding="utf-8")
         source = f"<package>/{DEFAULT_MACHINE_FILE}"
+        data = parse_toml(text, source)
     else:
         source = str(path)
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ConfigError(source, None, "no such file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(source, None, f"cannot read: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(source, None, f"not valid TOML: {exc}") from None
+        data = read_toml(path)
     return parse_machine(data, source)
