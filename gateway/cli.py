@@ -205,6 +205,9 @@ def run_run(args: argparse.Namespace) -> int:
     from .config import load_config
     from .core import GatewayCore
 
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = load_config(args.config)
     bus_cfg = dataclasses.replace(
         cfg.bus, **{k: v for k, v in (("interface", args.interface), ("channel", args.channel),

@@ -10,6 +10,7 @@ tests and the soak run call the same step() with a simulated clock.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -27,6 +28,11 @@ from .j1939 import Lamps as DmLamps
 from .kinematics import modes
 from .kinematics.geometry import Machine
 
+LOG = logging.getLogger("gateway")
+REJECT_LOG_INTERVAL_S = 1.0
+"""Each reject reason is logged at most once per this interval, with the running count (never silently)."""
+REJECTED_KEPT = 256
+"""How many of the latest rejected frames the core keeps for inspection (bounded: no growth under a flood)."""
 JOYSTICK_ERROR_RAW = 1022
 JOYSTICK_NOT_AVAILABLE_RAW = 1023
 STROKE_TOLERANCE_M = 0.005
@@ -102,7 +108,8 @@ class GatewayCore:
         self.next_counters_s = 0.0
         self.next_dm1_s = 0.0
         self.pending_tp: deque[tuple[float, Frame]] = deque()
-        self.rejected_log: list[tuple[float, Rejected]] = []
+        self.rejected_log: deque[tuple[float, Rejected]] = deque(maxlen=REJECTED_KEPT)
+        self._reject_logged_s: dict[RejectReason, float] = {}
         self.frames_received = 0
 
     def _receive(self, now_s: float, frames: Iterable[tuple[int, bytes, bool]]) -> list[safety.IntegrityEvent]:
@@ -114,6 +121,7 @@ class GatewayCore:
             if isinstance(d, Rejected):
                 self.counters[d.reason] += 1
                 self.rejected_log.append((now_s, d))
+                self._log_reject(now_s, arbitration_id, d)
                 source = _SOURCE_OF_MESSAGE.get(d.message_name or "")
                 kind = _EVENT_OF_REJECT.get(d.reason)
                 if source is not None and kind is not None:
@@ -133,6 +141,14 @@ class GatewayCore:
             else:
                 self.counters[RejectReason.OTHER_SOURCE] += 1
         return events
+
+    def _log_reject(self, now_s: float, arbitration_id: int, d: Rejected) -> None:
+        """Log a rejected frame, at most once per reason and interval, with the count so far."""
+        last = self._reject_logged_s.get(d.reason)
+        if last is None or now_s - last >= REJECT_LOG_INTERVAL_S:
+            self._reject_logged_s[d.reason] = now_s
+            LOG.warning("rejected frame %#010x (%s): %s: %s; %d %s so far", arbitration_id,
+                        d.message_name or "unknown", d.reason.name, d.detail, self.counters[d.reason], d.reason.name)
 
     def _sensor(self, now_s: float, d: SensorFrame) -> safety.IntegrityEvent:
         """Counter check, then the Kalman update; a replayed counter is stale data and is not used."""
