@@ -248,6 +248,11 @@ class GatewayCore:
         spools = self._clamp(pose, out.spool_permille) if moving else co.NEUTRAL  # type: ignore[union-attr]
         self.co_state = new_co if moving else co.reset(self.co_state)
         state = GatewayState(int(decision.state))
+        if self.report is None or state != self.report.state or decision.active_faults != self.report.active_faults:
+            faults = ", ".join(f"{f.name} (SPN {f.spn} FMI {f.fmi})" for f in sorted(decision.active_faults,
+                                                                                    key=lambda f: f.spn))
+            LOG.log(logging.WARNING if decision.active_faults else logging.INFO, "t=%.3f s state %s, faults: %s",
+                    now_s, state.name, faults or "none")
         flags = out.flags if (moving and out is not None) else 0
         rec = int(out.recommendation) if (moving and out is not None) else int(
             _BUS_RECOMMENDATION[decision.recommendation])
