@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -240,7 +241,11 @@ def run_run(args: argparse.Namespace) -> int:
     try:
         stats = runtime.run_realtime(core, bus, log=log, duration_s=args.duration, should_stop=lambda: stop["now"],
                                      on_cycle=_status)
-        runtime.send_frames(bus, core.neutral_frames(), stats)
+        stop_frames = core.neutral_frames()
+        runtime.send_frames(bus, stop_frames, stats)
+        if log is not None:
+            for f in stop_frames:
+                log.write(time.monotonic(), f.arbitration_id, f.data, True, False)
     finally:
         bus.shutdown()
         if log is not None:

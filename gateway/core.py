@@ -73,6 +73,16 @@ class CycleReport:
     cgd_velocity_m_s: tuple[float, float]
 
 
+def _all_finite(command: co.Command, pose: co.Pose | None, out: co.Output | None) -> bool:
+    """NaN or infinity anywhere in what the cycle read or computed (inputs, pose, command) is a fault."""
+    values = [command.x, command.y, command.stand]
+    if pose is not None:
+        values += [*pose.extension_m, *pose.rod_velocity_m_s, pose.x_m, pose.y_m, pose.cgd_rad]
+    if out is not None:
+        values += [*out.spool_permille, *out.rod_velocity_m_s, *out.cgd_velocity_m_s]
+    return all(math.isfinite(v) for v in values)
+
+
 @dataclass
 class _JoystickSeen:
     frame: JoystickFrame | None = None
@@ -126,6 +136,8 @@ class GatewayCore:
                 kind = _EVENT_OF_REJECT.get(d.reason)
                 if source is not None and kind is not None:
                     events.append(safety.IntegrityEvent(source, kind))
+                    if source in safety.CYLINDERS:
+                        self.counter_checks[safety.CYLINDERS.index(source)].reset()
             elif isinstance(d, JoystickFrame):
                 self.joystick = _JoystickSeen(d, now_s)
                 if d.reason is RejectReason.OUT_OF_RANGE:
@@ -233,7 +245,7 @@ class GatewayCore:
         events = self._receive(now_s, frames)
         pose = self._pose()
         new_co, out, compute_ok = self._candidate(pose, dt)
-        finite = out is None or all(math.isfinite(s) for s in out.spool_permille)
+        finite = _all_finite(self._command(), pose, out)
         inputs = self._inputs(now_s, events, finite, compute_ok)
         self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
         if decision.reset_estimators:

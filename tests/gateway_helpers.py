@@ -1,0 +1,309 @@
+"""Shared helpers for the gateway-level tests: a lock-step rig around GatewayCore.step and frame utilities.
+
+``Rig`` puts one GatewayCore and one sim.node.SimNode (the simulated LP-19: sim.machine hydraulics, the
+valve controller, the noisy CRC-sealed sensors) on a simulated clock, one gateway cycle (10 ms) per call,
+with no bus in between: the sim's frames go straight into ``core.step`` and the gateway's frames straight
+back into the sim on the next cycle. The joystick is a ``StickOperator`` whose command the test sets; the
+SimNode sends it as BJM1 every 20 ms. A test injects faults with ``rig.tamper``, a function
+``(t, frames) -> frames`` applied to the frames the gateway receives each cycle, built from the helpers
+below (which encode with GatewayDatabase, so the frames are exactly as the DBC defines them).
+
+Every cycle is recorded: ``rig.history`` holds (t, frames received, frames sent, CycleReport), from which
+``valve_spools``, ``dm1_messages`` and ``counters_frames`` read back what went on the bus.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Callable, Iterable, Sequence
+
+from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, GatewayState, OtherFrame, ValveFrame, frame_crc
+from gateway.config import GatewayConfig
+from gateway.core import CycleReport, GatewayCore
+from gateway.j1939 import (PGN_DM1, PGN_TP_CM, PGN_TP_DT, TP_CM_BAM, Dtc, Frame, Lamps, parse_dm1, parse_id,
+                           reassemble_bam)
+from gateway.kinematics.geometry import Machine
+from sim import machine as mach
+from sim.node import NodeConfig, SimNode
+from sim.operators import JoystickCommand, OperatorState
+from sim.scenarios import pump_capacity_l_min
+from sim.sensors import SensorConfig
+
+CYCLE_S = 0.010
+ENABLE = 1
+"""BJM1 button of the enable (dead-man) function in the default config."""
+RawFrame = tuple[int, bytes, bool]
+"""(arbitration id, data, is_extended): what GatewayCore.step takes."""
+
+NEUTRAL = JoystickCommand()
+ENABLED = JoystickCommand(0.0, 0.0, {ENABLE: 1})
+PUSH = JoystickCommand(0.0, 1.0, {ENABLE: 1})
+"""Y full forward with enable held: the CGD moves out toward the tree in coordinated mode."""
+
+
+def same_message(db: GatewayDatabase, arbitration_id: int, name: str) -> bool:
+    """True if the id is message ``name`` (priority + PGN) from its configured source address."""
+    return arbitration_id == db.ids[name]
+
+
+def seal(db: GatewayDatabase, name: str, raw: dict[str, int], sa: int | None = None) -> RawFrame:
+    """A CRC-sealed sensor frame with any raw values (even outside the DBC range) and any source address."""
+    msg = db.db.get_message_by_name(name)
+    data = bytearray(msg.encode(dict(raw, Crc=0), scaling=False, padding=True, strict=False))
+    data[7] = frame_crc(parse_id(msg.frame_id).pgn, bytes(data))
+    arb = db.ids[name] if sa is None else (db.ids[name] & ~0xFF) | sa
+    return arb, bytes(data), True
+
+
+def sensor_fields(db: GatewayDatabase, data: bytes, name: str) -> dict[str, int]:
+    """Raw signal values of a sensor frame."""
+    return dict(db.db.get_message_by_name(name).decode(bytes(data), decode_choices=False, scaling=False))
+
+
+class StickOperator:
+    """A sim operator whose joystick command is whatever the test last set (``command``)."""
+
+    def __init__(self, command: JoystickCommand = NEUTRAL) -> None:
+        self.command = command
+
+    def start(self) -> OperatorState:
+        return OperatorState("test", (("test", 0.0),))
+
+    def step(self, state: OperatorState, t_s: float, pose, gateway=None) -> tuple[OperatorState, JoystickCommand]:
+        return replace(state, last_t_s=t_s), self.command
+
+
+@dataclass
+class Cycle:
+    """One recorded gateway cycle."""
+
+    t: float
+    received: list[RawFrame]
+    sent: list[Frame]
+    report: CycleReport
+
+
+@dataclass
+class Rig:
+    """GatewayCore + SimNode in lock-step on a simulated clock (see the module docstring)."""
+
+    machine: Machine
+    config: GatewayConfig = field(default_factory=GatewayConfig)
+    start_reach_m: float | None = None
+    seed: int = 0
+    sensor_noise_m: float = 0.03e-3
+
+    def __post_init__(self) -> None:
+        self.core = GatewayCore(self.config, self.machine)
+        a = self.config.addresses
+        self.db = GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=self.config.sensor_sas,
+                                  gateway_sa=a.gateway_sa)
+        self.stick = StickOperator()
+        start = self.machine.approach.min_reach_m if self.start_reach_m is None else self.start_reach_m
+        params = mach.machine_params(self.machine)
+        state = mach.initial_state_at(self.machine, start, self.machine.approach.height_m, params)
+        scenario = "approach-diverter" if self.config.diverter else "approach"
+        node_cfg = NodeConfig(pump_capacity_l_min=pump_capacity_l_min(scenario, self.machine),
+                              sensor=SensorConfig(noise_std_m=self.sensor_noise_m))
+        self.node = SimNode(state, self.stick, db=self.db, seed=self.seed, config=node_cfg)
+        self.tamper: Callable[[float, list[RawFrame]], list[RawFrame]] | None = None
+        self.history: list[Cycle] = []
+        self.k = 0
+        self._to_sim: list[Frame] = []
+
+    # ---- driving ----------------------------------------------------------------------------------------
+
+    @property
+    def t(self) -> float:
+        """Time of the next cycle."""
+        return self.k * CYCLE_S
+
+    @property
+    def last(self) -> Cycle:
+        return self.history[-1]
+
+    @property
+    def state(self) -> GatewayState:
+        return self.last.report.state
+
+    def cycle(self, extra: Iterable[RawFrame] = ()) -> Cycle:
+        """One gateway cycle: sim step, tamper, extra frames appended, core.step, record."""
+        t = self.t
+        sim_out = self.node.step(t, [(f.arbitration_id, f.data) for f in self._to_sim])
+        frames: list[RawFrame] = [(f.arbitration_id, bytes(f.data), True) for f in sim_out]
+        if self.tamper is not None:
+            frames = list(self.tamper(t, frames))
+        frames.extend(extra)
+        out = self.core.step(t, frames)
+        self._to_sim = out
+        assert self.core.report is not None
+        c = Cycle(t, frames, out, self.core.report)
+        self.history.append(c)
+        self.k += 1
+        return c
+
+    def run(self, seconds: float, command: JoystickCommand | None = None) -> list[Cycle]:
+        """Run for ``seconds`` (whole cycles), optionally setting the joystick first."""
+        if command is not None:
+            self.stick.command = command
+        n = round(seconds / CYCLE_S)
+        return [self.cycle() for _ in range(n)]
+
+    def run_until(self, pred: Callable[[Cycle], bool], timeout_s: float,
+                  command: JoystickCommand | None = None) -> Cycle:
+        """Run until pred(cycle) holds; AssertionError after timeout_s."""
+        if command is not None:
+            self.stick.command = command
+        for _ in range(round(timeout_s / CYCLE_S)):
+            c = self.cycle()
+            if pred(c):
+                return c
+        raise AssertionError(f"condition not reached within {timeout_s} s (state {self.state.name}, "
+                             f"faults {sorted(f.name for f in self.last.report.active_faults)})")
+
+    def to_ready(self) -> None:
+        """Boot with the joystick neutral until the gateway is READY."""
+        self.run_until(lambda c: c.report.state == GatewayState.READY, 1.0, NEUTRAL)
+
+    def to_moving(self, push_s: float = 1.0) -> None:
+        """READY, enable pressed -> ACTIVE, then the joystick pushed for push_s: the CGD is moving."""
+        self.to_ready()
+        self.run_until(lambda c: c.report.state == GatewayState.ACTIVE, 0.2, ENABLED)
+        self.run(push_s, PUSH)
+        assert self.state == GatewayState.ACTIVE, self.last.report.active_faults
+        assert any(s != 0 for s in valve_spools(self.db, self.last.sent)), "not moving"
+        assert self.node.machine.velocity_m_s != (0.0, 0.0, 0.0)
+
+    # ---- reading back -------------------------------------------------------------------------------------
+
+    def spools_since(self, t0: float) -> list[tuple[float, tuple[int, int, int]]]:
+        """(t, spools) of every cycle at or after t0."""
+        return [(c.t, valve_spools(self.db, c.sent)) for c in self.history if c.t >= t0 - 1e-9]
+
+    def sent_since(self, t0: float) -> list[tuple[float, Frame]]:
+        return [(c.t, f) for c in self.history if c.t >= t0 - 1e-9 for f in c.sent]
+
+
+def valve_frames(db: GatewayDatabase, frames: Iterable[Frame]) -> list[ValveFrame]:
+    """The decoded valve setpoints among frames (checksum-valid by construction of decode)."""
+    out = []
+    for f in frames:
+        d = db.decode(f.arbitration_id, f.data)
+        if isinstance(d, ValveFrame):
+            out.append(d)
+    return out
+
+
+def valve_spools(db: GatewayDatabase, frames: Iterable[Frame]) -> tuple[int, int, int]:
+    """SpoolCommand of boom, arm, stand in one cycle's frames; AssertionError unless each appears once."""
+    vf = valve_frames(db, frames)
+    assert sorted(int(v.section) for v in vf) == [0, 1, 2], f"valve frames {vf}"
+    by = {int(v.section): v.spool_permille for v in vf}
+    return by[0], by[1], by[2]
+
+
+@dataclass(frozen=True)
+class Dm1:
+    """One DM1 the gateway sent (single frame or reassembled BAM)."""
+
+    t: float
+    lamps: Lamps
+    dtcs: tuple[Dtc, ...]
+    via_bam: bool
+
+    @property
+    def codes(self) -> set[tuple[int, int]]:
+        return {(d.spn, d.fmi) for d in self.dtcs}
+
+
+def dm1_messages(sent: Sequence[tuple[float, Frame]], gateway_sa: int = 0x2A) -> list[Dm1]:
+    """Every complete DM1 in a frame sequence, in order: single frames and BAM (TP.CM + TP.DT) sequences.
+
+    A BAM interrupted by a new TP.CM (the gateway restarts it when the DM1 changes) is dropped.
+    """
+    out: list[Dm1] = []
+    bam: list[Frame] | None = None
+    bam_t = 0.0
+    for t, f in sent:
+        jid = parse_id(f.arbitration_id)
+        if jid.sa != gateway_sa:
+            continue
+        if jid.pgn == PGN_DM1:
+            lamps, dtcs = parse_dm1(f.data)
+            out.append(Dm1(t, lamps, tuple(dtcs), False))
+        elif jid.pgn == PGN_TP_CM and f.data[0] == TP_CM_BAM:
+            pgn = int.from_bytes(f.data[5:8], "little")
+            bam, bam_t = ([f] if pgn == PGN_DM1 else None), t
+        elif jid.pgn == PGN_TP_DT and bam is not None:
+            bam.append(f)
+            if len(bam) == bam[0].data[3] + 1:
+                pgn, payload = reassemble_bam(bam)
+                assert pgn == PGN_DM1
+                lamps, dtcs = parse_dm1(payload)
+                out.append(Dm1(bam_t, lamps, tuple(dtcs), True))
+                bam = None
+    return out
+
+
+def counters_frames(db: GatewayDatabase, sent: Iterable[tuple[float, Frame]]) -> list[tuple[float, dict]]:
+    """(t, signals) of every GatewayCounters frame sent."""
+    out = []
+    for t, f in sent:
+        if same_message(db, f.arbitration_id, "GatewayCounters"):
+            d = db.decode(f.arbitration_id, f.data)
+            assert isinstance(d, OtherFrame), d
+            out.append((t, d.signals))
+    return out
+
+
+# ---- tamper building blocks --------------------------------------------------------------------------------
+
+def is_sensor(db: GatewayDatabase, frame: RawFrame, cylinder: int) -> bool:
+    return same_message(db, frame[0], SENSOR_MESSAGES[cylinder])
+
+
+def is_joystick(db: GatewayDatabase, frame: RawFrame) -> bool:
+    return same_message(db, frame[0], "BJM1")
+
+
+def map_frames(pred: Callable[[RawFrame], bool], fn: Callable[[float, RawFrame], RawFrame | None]
+               ) -> Callable[[float, list[RawFrame]], list[RawFrame]]:
+    """A tamper applying fn to the frames pred selects (fn returns None to drop the frame)."""
+    def tamper(t: float, frames: list[RawFrame]) -> list[RawFrame]:
+        out = []
+        for fr in frames:
+            if pred(fr):
+                new = fn(t, fr)
+                if new is not None:
+                    out.append(new)
+            else:
+                out.append(fr)
+        return out
+    return tamper
+
+
+def resealed_sensor(db: GatewayDatabase, frame: RawFrame, cylinder: int, *, add_m: float = 0.0,
+                    counter: int | None = None, raw_rod: int | None = None) -> RawFrame:
+    """The same sensor frame with its rod reading shifted / replaced or its counter replaced, CRC re-sealed."""
+    name = SENSOR_MESSAGES[cylinder]
+    raw = sensor_fields(db, frame[1], name)
+    if raw_rod is not None:
+        raw["RodExtension"] = raw_rod
+    elif add_m:
+        raw["RodExtension"] = raw["RodExtension"] + round(add_m * 1e3 / 0.05)
+    if counter is not None:
+        raw["Counter"] = counter
+    return seal(db, name, raw)
+
+
+def bad_crc(frame: RawFrame) -> RawFrame:
+    data = bytearray(frame[1])
+    data[7] ^= 0x5A
+    return frame[0], bytes(data), frame[2]
+
+
+__all__ = [
+    "CYCLE_S", "ENABLE", "ENABLED", "NEUTRAL", "PUSH", "Cycle", "Dm1", "Rig", "RawFrame", "StickOperator",
+    "bad_crc", "counters_frames", "dm1_messages", "is_joystick", "is_sensor", "map_frames", "resealed_sensor",
+    "same_message", "seal", "sensor_fields", "valve_frames", "valve_spools",
+]

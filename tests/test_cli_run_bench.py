@@ -1,0 +1,200 @@
+"""`gateway run` and `gateway bench` through cli.main, in-process so python-can's virtual bus is shared.
+
+A listener bus on the same virtual channel sees everything the gateway sends. `gateway run` installs SIGINT and
+SIGTERM handlers; the ``signals`` fixture puts pytest's back afterwards.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from gateway import cli
+from gateway.bench import SessionResult
+from gateway.codec import GatewayDatabase, GatewayState, OtherFrame, ValveFrame
+
+
+@pytest.fixture(autouse=True)
+def signals():
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in saved.items():
+        signal.signal(s, h)
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"lp19-cli-{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture
+def listener(channel):
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    yield bus
+    bus.shutdown()
+
+
+def drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (msg := bus.recv(timeout=0.0)) is not None:
+        out.append(msg)
+    return out
+
+
+def main(capsys, *argv: str) -> tuple[int, str, str]:
+    try:
+        code = cli.main(list(argv))
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# ---- gateway run: bad input -> exit 2, nothing on the bus ---------------------------------------------------
+
+@pytest.mark.parametrize("section, text, field", [
+    ("loop", "cycle_s = 0.5", "loop.cycle_s"),
+    ("safety", "joystick_timeout = 0.06", "safety.joystick_timeout"),
+    ("addresses", "joystick_sa = 300", "addresses.joystick_sa"),
+    ("coordination", "max_accel_m_s2 = -1.0", "coordination.max_accel_m_s2"),
+])
+def test_run_bad_config_field_exit_2_names_file_and_field_sends_nothing(capsys, tmp_path, channel, listener,
+                                                                          section, text, field):
+    cfg = tmp_path / "gateway.toml"
+    cfg.write_text(f'[bus]\ninterface = "virtual"\nchannel = "{channel}"\n\n[{section}]\n{text}\n', encoding="utf-8")
+    code, out, err = main(capsys, "run", "--config", str(cfg), "--duration", "0.2", "--quiet")
+    assert code == 2
+    assert str(cfg) in err and field in err
+    assert len(err.strip().splitlines()) == 1
+    assert out == ""
+    assert listener.recv(timeout=0.05) is None
+
+
+def test_run_good_config_on_the_same_channel_does_send(capsys, tmp_path, channel, listener):
+    """The control for the test above: the same file without the bad field puts frames on the listener's bus."""
+    cfg = tmp_path / "gateway.toml"
+    cfg.write_text(f'[bus]\ninterface = "virtual"\nchannel = "{channel}"\n\n[loop]\ncycle_s = 0.01\n',
+                   encoding="utf-8")
+    code, _, err = main(capsys, "run", "--config", str(cfg), "--duration", "0.1", "--quiet")
+    assert code == 0, err
+    assert len(drain(listener)) >= 3 * 5
+
+
+def test_run_bad_interface_exit_2(capsys, channel, listener):
+    code, out, err = main(capsys, "run", "--interface", "no-such-interface", "--channel", channel,
+                          "--duration", "0.2", "--quiet")
+    assert code == 2
+    assert "no-such-interface" in err and err.startswith("gateway run: error:")
+    assert listener.recv(timeout=0.05) is None
+
+
+def test_run_bad_log_suffix_exit_2_sends_nothing(capsys, tmp_path, channel, listener):
+    code, _, err = main(capsys, "run", "--interface", "virtual", "--channel", channel, "--duration", "0.2",
+                        "--log", str(tmp_path / "frames.txt"), "--quiet")
+    assert code == 2 and "frames.txt" in err
+    assert listener.recv(timeout=0.05) is None
+
+
+# ---- gateway run on a virtual bus --------------------------------------------------------------------------
+
+def _run(capsys, channel, duration="0.3", *extra) -> str:
+    code, _, err = main(capsys, "run", "--interface", "virtual", "--channel", channel, "--duration", duration,
+                        "--quiet", *extra)
+    assert code == 0, err
+    return err
+
+
+def test_run_sends_neutral_setpoints_every_cycle(capsys, channel, listener):
+    err = _run(capsys, channel)
+    db = GatewayDatabase()
+    msgs = drain(listener)
+    valves = [db.decode_message(m) for m in msgs if (m.arbitration_id & 0x1FFFFF00) in
+              {db.ids[n] & 0x1FFFFF00 for n in ("ValveBoomSetpoint", "ValveArmSetpoint", "ValveStandSetpoint")}]
+    assert all(isinstance(v, ValveFrame) for v in valves)
+    # 0.3 s at 10 ms: about 30 cycles of 3 setpoints, plus the 3 fail-safe frames at the stop
+    assert 3 * 20 <= len(valves) <= 3 * 32 + 3 and len(valves) % 3 == 0
+    assert all(v.spool_permille == 0 for v in valves)
+    assert [v.failsafe for v in valves[-3:]] == [True] * 3
+    assert sorted(int(v.section) for v in valves[-3:]) == [0, 1, 2]
+    status = [db.decode_message(m) for m in msgs if m.arbitration_id == db.ids["GatewayStatus"]]
+    assert 2 <= len(status) <= 4  # 100 ms period
+    assert all(isinstance(s, OtherFrame) and s.signals["GatewayState"] == GatewayState.INIT for s in status)
+    # the closing line reports what was sent
+    cycles = len(valves) // 3 - 1
+    assert f"{cycles} cycles" in err and f"out {len(msgs)}" in err
+
+
+def _read_log(path: Path) -> list[can.Message]:
+    with can.LogReader(str(path)) as reader:
+        return list(reader)
+
+
+def test_run_log_is_candump_format_with_the_frames_sent(capsys, tmp_path, channel, listener):
+    path = tmp_path / "run.log"
+    _run(capsys, channel, "0.3", "--log", str(path))
+    sent = drain(listener)
+    first = path.read_text(encoding="utf-8").splitlines()[0]
+    assert first.startswith("(") and "#" in first  # candump -L: (time) channel ID#DATA
+    logged = _read_log(path)
+    assert logged, "empty log"
+    assert all(not m.is_rx for m in logged)  # nothing else on the bus: every line is a frame sent
+    assert len(logged) >= len(sent) - 3
+    pairs = list(zip(logged, sent))
+    assert all(a.arbitration_id == b.arbitration_id and bytes(a.data) == bytes(b.data) and a.is_extended_id
+               for a, b in pairs)
+    assert logged[-1].timestamp >= logged[0].timestamp
+
+
+def test_run_log_holds_every_frame_sent_including_the_stop(capsys, tmp_path, channel, listener):
+    path = tmp_path / "run.log"
+    _run(capsys, channel, "0.2", "--log", str(path))
+    sent = drain(listener)
+    assert len(_read_log(path)) == len(sent)
+
+
+# ---- gateway bench -----------------------------------------------------------------------------------------
+
+SUMMARY_KEYS = {f.name for f in dataclasses.fields(SessionResult)} - {"trace"}
+
+
+def test_bench_json_summary_and_log(capsys, tmp_path):
+    out_dir = tmp_path / "bench"
+    code, out, err = main(capsys, "bench", "--session", "approach-standard", "--json", "--no-plots",
+                          "--out", str(out_dir))
+    assert code == 0, err
+    doc = json.loads(out)  # stdout is the JSON and nothing else; progress went to stderr
+    assert "== session approach-standard" in err
+    assert set(doc["sessions"]) == {"approach-standard"}
+    s = doc["sessions"]["approach-standard"]
+    assert set(s) == SUMMARY_KEYS
+    assert s["faults"] == [] and s["rejected"] == {} and s["final_state"] == "READY"
+    assert 7.99 <= s["peak_reach_m"] <= 8.0
+    assert s["approach_time_s"] == pytest.approx(s["predicted_time_s"], rel=0.10)
+    assert doc["plots"] == []
+    log = out_dir / "bench_approach-standard.log"
+    assert doc["logs"] == [str(log)]
+    assert not list(out_dir.glob("*.png"))
+    frames = _read_log(log)
+    assert len(frames) == s["frames_gateway_rx"] + s["frames_gateway_tx"]
+    assert sum(1 for m in frames if m.is_rx) == s["frames_gateway_rx"]
+
+
+def test_bench_out_is_a_file_exit_2(capsys, tmp_path):
+    f = tmp_path / "not-a-dir"
+    f.write_text("x", encoding="utf-8")
+    code, out, err = main(capsys, "bench", "--session", "approach-standard", "--no-plots", "--out", str(f))
+    assert code == 2
+    assert str(f) in err and "--out" in err
+    assert out == ""
+    assert f.read_text(encoding="utf-8") == "x"
+
+
+def test_bench_unknown_session_is_a_usage_error(capsys, tmp_path):
+    code, _, err = main(capsys, "bench", "--session", "no-such", "--out", str(tmp_path))
+    assert code == 2 and "no-such" in err
