@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine:
 #   make bench   - gateway + simulated machine + scripted operator on the in-process virtual bus
-#   make test    - the test suite (what .ci/run calls)
+#   make test    - the test suite (what .ci/run calls), then the HIL tests on vcan0 (deploy/hil/test-hil)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
@@ -18,6 +18,7 @@ bench: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+	deploy/hil/test-hil $(BIN)/python
 
 analyze: $(STAMP)
 	$(BIN)/gateway analyze --speed 0.39

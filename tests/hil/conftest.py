@@ -58,3 +58,43 @@ def vcan_channel() -> str:
     if _WHY_NOT is not None:
         pytest.skip(f"HIL: {_WHY_NOT}")
     return HIL_CHANNEL
+
+
+# --------------------------------------------------------------------------- gateway/sim HIL fixtures
+@pytest.fixture(scope="session", autouse=True)
+def _hil_figures_file(request):
+    """out/hil_figures.json starts afresh in a session that runs HIL tests (not in the normal run)."""
+    if _WHY_NOT is None and any(i.get_closest_marker("hil") for i in request.session.items):
+        import platform
+        import time as _time
+
+        from helpers import start_figures_file
+
+        start_figures_file({"kernel": platform.release(), "machine": platform.machine(),
+                            "guest": in_bench_guest(), "cpus": os.cpu_count(),
+                            "started": _time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    yield
+
+
+@pytest.fixture
+def bench(vcan_channel, tmp_path):
+    """A Bench (tests/hil/helpers.py) on vcan0: every process it starts is stopped at teardown."""
+    from helpers import Bench
+
+    b = Bench(tmp_path, vcan_channel)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+@pytest.fixture
+def figures(request, capsys):
+    """figures(dict): print the measured figures to the terminal (CI log) and record them in out/hil_figures.json."""
+    from helpers import record_figures
+
+    def _record(values: dict, key: str | None = None) -> None:
+        with capsys.disabled():
+            record_figures(key or request.node.name, values)
+
+    return _record

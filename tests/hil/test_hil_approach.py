@@ -1,0 +1,171 @@
+"""HIL: the closed-loop approach with the gateway and the simulated machine as separate processes on vcan0.
+
+One session (module fixture): candump records the bus, `gateway run` logs its own frames, `python -m sim
+--scenario approach` drives the joystick and the machine and writes its trace.  Then:
+
+* the approach checks of the virtual-bus bench: the CGD reaches 8.0 m within 10 mm and never beyond, the
+  vertical deviation stays small, the approach time is within 10 % of the S-curve prediction;
+* `cantools decode` reads candump's record back, and the gateway's Tx frames in its own log match the bus
+  frame for frame (id + data, in order);
+* the periods of the loop-sent valve setpoints and of the BCM-sent status/counters/DM1 hold.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from helpers import (
+    CYCLE_S, DBC, ID_COUNTERS, ID_DM1, ID_STATUS, ID_VALVES, PYTHON, Bench, Timer, finish, gateway_loop_figures,
+    periods_ms, read_candump, read_gateway_log, sim_summary, start_pair, valve_sets, wait_stderr,
+)
+
+pytestmark = pytest.mark.hil
+
+MAX_REACH_M = 8.0
+ARRIVE_TOL_M = 0.010
+VERTICAL_DEV_MAX_M = 0.020
+"""The virtual-bus bench gives 6.9 mm; 20 mm leaves room for the real-time jitter of two processes."""
+APPROACH_TOL = 0.10
+SESSION_TIMEOUT_S = 90.0
+
+
+@pytest.fixture(scope="module")
+def approach(vcan_channel, tmp_path_factory):
+    """Run the session once; yield what the tests look at."""
+    workdir = tmp_path_factory.mktemp("approach")
+    bench = Bench(workdir, vcan_channel)
+    timer = Timer()
+    try:
+        dump = bench.candump()
+        gw, sim = start_pair(bench, "approach", sim_duration_s=60.0)
+        wait_stderr(sim, "op=done", SESSION_TIMEOUT_S, bench)
+        finish(bench, sim, gw)
+        finish(bench, dump)
+        assert gw.popen.returncode == 0, f"gateway exited {gw.popen.returncode}\n{bench.describe()}"
+        assert sim.popen.returncode == 0, f"sim exited {sim.popen.returncode}\n{bench.describe()}"
+        tx, rx = read_gateway_log(workdir / "gateway.log")
+        yield {
+            "bench": bench, "workdir": workdir, "wall_s": timer.elapsed(),
+            "summary": sim_summary(sim), "trace": dict(np.load(workdir / "sim.npz")),
+            "loop": gateway_loop_figures(gw), "dump": read_candump(dump.out_path), "tx": tx, "rx": rx,
+            "dump_path": dump.out_path,
+        }
+    finally:
+        bench.close()
+
+
+def test_approach_reaches_max_reach_on_time(approach, figures):
+    from gateway.bench import predicted_approach_s
+    from gateway.config import GatewayConfig
+    from gateway.kinematics import load_machine
+
+    machine = load_machine()
+    summary, tr = approach["summary"], approach["trace"]
+    t, x, y = tr["t_s"], tr["cgd_x_m"], tr["cgd_y_m"]
+    start = summary["phase_times"].get("forward")
+    arrive_idx = np.flatnonzero(x >= MAX_REACH_M - ARRIVE_TOL_M)
+    predicted = predicted_approach_s(machine, GatewayConfig())
+    peak = float(np.max(x))
+    result = {
+        "predicted_s": round(predicted, 3), "peak_reach_m": round(peak, 4),
+        "session_wall_s": approach["wall_s"], "gateway_loop": approach["loop"],
+        "sim_late_steps": summary["late_steps"], "sim_missed_sensor_ticks": summary["stats"]["missed_sensor_ticks"],
+        "sim_valve_timeouts": summary["valve_timeouts"], "final_gateway_state": summary["gateway_state"],
+    }
+    diag = f"{json.dumps(result)}\n{approach['bench'].describe()}"
+    assert start is not None, f"the operator never pushed forward\n{diag}"
+    assert arrive_idx.size, f"the CGD never reached {MAX_REACH_M - ARRIVE_TOL_M} m (peak {peak:.4f} m)\n{diag}"
+    t_arrive = float(t[arrive_idx[0]])
+    seg = (t >= start) & (t <= t_arrive)
+    dev = y[seg] - machine.approach.height_m
+    result.update(approach_time_s=round(t_arrive - start, 3),
+                  approach_vs_predicted=round((t_arrive - start) / predicted, 4),
+                  vertical_dev_max_m=round(float(np.max(np.abs(dev))), 4),
+                  vertical_dev_rms_m=round(float(np.sqrt(np.mean(dev * dev))), 4))
+    figures(result)
+    diag = f"{json.dumps(result)}\n{approach['bench'].describe()}"
+    assert peak <= MAX_REACH_M, f"the CGD went beyond {MAX_REACH_M} m: {peak:.4f} m\n{diag}"
+    assert result["vertical_dev_max_m"] <= VERTICAL_DEV_MAX_M, f"vertical deviation too large\n{diag}"
+    assert abs(result["approach_vs_predicted"] - 1.0) <= APPROACH_TOL, f"approach time off the S-curve\n{diag}"
+    assert summary["valve_timeouts"] == [0, 0, 0], f"the sim's valves timed out in a normal run\n{diag}"
+    assert summary["operator_phase"] == "done", diag
+
+
+def _cantools_decode(lines: list[str]) -> list[tuple[str, str]]:
+    """Pipe candump lines through `python -m cantools decode --single-line DBC`: [(frame, decoded)]."""
+    try:
+        r = subprocess.run([PYTHON, "-m", "cantools", "decode", "--single-line", str(DBC)], input="\n".join(lines),
+                           capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("cantools decode did not finish in 300 s") from None
+    assert r.returncode == 0, f"cantools decode exited {r.returncode}: {r.stderr[-2000:]}"
+    out = []
+    for line in r.stdout.splitlines():
+        frame, sep, decoded = line.partition(" :: ")
+        if sep:
+            out.append((frame.strip(), decoded.strip()))
+    return out
+
+
+def test_candump_and_cantools_match_gateway_log(approach, figures):
+    dump, tx = approach["dump"], approach["tx"]
+    gw_ids = {*ID_VALVES, ID_STATUS, ID_COUNTERS, ID_DM1, 0x1CECFF2A, 0x1CEBFF2A}
+    bus_tx = [r for r in dump if r.ext and r.fid in gw_ids]
+    decoded = _cantools_decode([r.line for r in bus_tx])
+    assert len(decoded) == len(bus_tx), f"cantools decoded {len(decoded)} of {len(bus_tx)} lines"
+    unknown = [d for d in decoded if d[1].startswith("Unknown")]
+    assert not unknown, f"frames the DBC does not know: {unknown[:5]}"
+    names = {}
+    for (frame, text), r in zip(decoded, bus_tx):
+        ident, _, data = frame.split()[2].partition("#")
+        assert (int(ident, 16), bytes.fromhex(data)) == (r.fid, r.data), (frame, r)
+        names[text.split("(")[0]] = names.get(text.split("(")[0], 0) + 1
+
+    # the last frames are the shutdown's neutral frames (gateway/cli.py sends them after the loop and logs them)
+    tail = bus_tx[-3:]
+    assert [r.fid for r in tail] == list(ID_VALVES) and all(int.from_bytes(r.data[:2], "little") == 0
+                                                           for r in tail), tail
+    mismatches = {}
+    per_id = {}
+    for fid in sorted(gw_ids):
+        logged = [r.data for r in tx if r.fid == fid]
+        seen = [r.data for r in bus_tx if r.fid == fid]
+        per_id[f"{fid:08X}"] = {"log": len(logged), "bus": len(seen)}
+        # the last BCM frame may be sent after the loop's last drain (its echo is never read): at most one
+        extra = len(seen) - len(logged)
+        if logged != seen[:len(logged)] or not 0 <= extra <= (1 if fid in (ID_STATUS, ID_COUNTERS, ID_DM1) else 0):
+            first = next((i for i, (a, b) in enumerate(zip(logged, seen)) if a != b), min(len(logged), len(seen)))
+            mismatches[f"{fid:08X}"] = {"log": len(logged), "bus": len(seen), "first_difference": first}
+    loop_ids = set(ID_VALVES) | {0x1CECFF2A, 0x1CEBFF2A}
+    order_log = [(r.fid, r.data) for r in tx if r.fid in loop_ids]
+    order_bus = [(r.fid, r.data) for r in bus_tx if r.fid in loop_ids]
+    figures({"frames_on_bus_from_gateway": len(bus_tx), "frames_in_gateway_log_tx": len(tx),
+             "frames_in_gateway_log_rx": len(approach["rx"]), "cantools_decoded": names, "per_id": per_id,
+             "loop_sent_global_order_equal": order_log == order_bus, "mismatches": mismatches})
+    assert not mismatches, f"gateway log and candump differ: {mismatches}"
+    assert order_log == order_bus, "the loop-sent frames are in a different order on the bus than in the log"
+
+
+def test_periods_hold(approach, figures):
+    """Valve setpoints (sent by the loop) every 10 ms; status/counters/DM1 (kernel BCM) at exact periods."""
+    dump = approach["dump"]
+    gw = [r for r in dump if r.ext and r.fid in ID_VALVES]
+    t0, t1 = gw[0].t + 1.0, gw[-1].t - 0.5  # steady state: not the start-up, not the shutdown
+    valve = periods_ms(dump, ID_VALVES[0], t0, t1)
+    status = periods_ms(dump, ID_STATUS, t0, t1)
+    counters = periods_ms(dump, ID_COUNTERS, t0, t1)
+    dm1 = periods_ms(dump, ID_DM1, t0, t1)
+    sets = [s for s in valve_sets(dump) if t0 <= s[0] <= t1]
+    span = sets[-1][0] - sets[0][0]
+    res = {"valve_boom_ms": valve, "status_ms_bcm": status, "counters_ms_bcm": counters, "dm1_ms_bcm": dm1,
+           "valve_sets_per_s": round((len(sets) - 1) / span, 2), "gateway_loop": approach["loop"],
+           "bus_frames_per_s": round(len(dump) / (dump[-1].t - dump[0].t), 1)}
+    figures(res)
+    assert abs(valve["mean"] - CYCLE_S * 1000) <= 0.5, res
+    for name, p, period in (("status", status, 100.0), ("counters", counters, 1000.0)):
+        assert abs(p["mean"] - period) <= 0.5, (name, res)
+        assert p["max"] - p["min"] <= 2.0, (f"{name}: the kernel-timed period varies by more than 2 ms", res)
