@@ -121,10 +121,14 @@ class GatewayCore:
         self.rejected_log: deque[tuple[float, Rejected]] = deque(maxlen=REJECTED_KEPT)
         self._reject_logged_s: dict[RejectReason, float] = {}
         self.frames_received = 0
+        # Whether any joystick frame of this cycle, not only the latest, reported error (1022) / n.a. (1023).
+        self._js_error = False
+        self._js_not_available = False
 
     def _receive(self, now_s: float, frames: Iterable[tuple[int, bytes, bool]]) -> list[safety.IntegrityEvent]:
         """Decode every received frame; count every rejected one; feed sensors to their filters."""
         events: list[safety.IntegrityEvent] = []
+        self._js_error = self._js_not_available = False
         for arbitration_id, data, is_extended in frames:
             self.frames_received += 1
             d = self.db.decode(arbitration_id, data, is_extended)
@@ -140,6 +144,10 @@ class GatewayCore:
                         self.counter_checks[safety.CYLINDERS.index(source)].reset()
             elif isinstance(d, JoystickFrame):
                 self.joystick = _JoystickSeen(d, now_s)
+                raws = (d.x_raw, d.y_raw)
+                self._js_not_available |= JOYSTICK_NOT_AVAILABLE_RAW in raws
+                self._js_error |= JOYSTICK_ERROR_RAW in raws or (
+                    not d.valid and d.reason not in (RejectReason.NOT_AVAILABLE, RejectReason.OUT_OF_RANGE))
                 if d.reason is RejectReason.OUT_OF_RANGE:
                     self.counters[RejectReason.OUT_OF_RANGE] += 1
                     events.append(safety.IntegrityEvent(safety.Source.JOYSTICK, safety.EventKind.OUT_OF_RANGE))
@@ -194,7 +202,8 @@ class GatewayCore:
             na = JOYSTICK_NOT_AVAILABLE_RAW in raws
             error = (not js.valid) and not na and js.reason is not RejectReason.OUT_OF_RANGE
             joystick = safety.JoystickInput(
-                age_s=now_s - self.joystick.at_s, error=error or JOYSTICK_ERROR_RAW in raws, not_available=na,
+                age_s=now_s - self.joystick.at_s, error=error or JOYSTICK_ERROR_RAW in raws or self._js_error,
+                not_available=na or self._js_not_available,
                 neutral=js.valid and js.neutral, enable_pressed=js.pressed(b.enable),
                 mode_toggle_pressed=js.pressed(b.mode_toggle))
         sensors = []

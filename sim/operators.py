@@ -115,6 +115,12 @@ def _stopped_for(state: OperatorState, t_s: float) -> float:
     return 0.0 if state.anchor is None else t_s - state.anchor[0]
 
 
+ACK_PERIOD_S = 0.6
+ACK_PRESS_S = 0.1
+"""Before moving, an operator who sees FAULT (e.g. a node that came up late) acknowledges it as a person
+would: joystick at neutral, a short enable press every ACK_PERIOD_S until the display shows READY."""
+
+
 def _ready(gateway: GatewayView | None) -> bool:
     """No display seen (no gateway) counts as ready; otherwise the gateway must show READY."""
     return gateway is None or gateway.state == GatewayState.READY
@@ -168,7 +174,8 @@ class ApproachOperator:
         s = _track_stop(replace(state, last_t_s=t_s), t_s, pose, self.stop_distance_m)
         in_phase = t_s - s.phase_start_s
         x = pose.cgd_x_m
-        if s.phase == "neutral" and in_phase >= self.neutral_s and (
+        released_s = t_s - s.extra.get("ack_t", -1.0)
+        if s.phase == "neutral" and in_phase >= self.neutral_s and released_s >= ACK_PRESS_S and (
                 _ready(gateway) or in_phase >= self.neutral_timeout_s):
             s = _enter(s, "enable", t_s)
         elif s.phase == "enable" and in_phase >= self.enable_settle_s:
@@ -193,6 +200,11 @@ class ApproachOperator:
         elif s.phase == "release" and in_phase >= self.release_s:
             s = _enter(s, "done", t_s)
         enable = {self.buttons.enable: 1} if s.phase in ("enable", "forward", "hold", "back", "release") else {}
+        if s.phase == "neutral" and gateway is not None and gateway.state == GatewayState.FAULT:
+            acknowledge = in_phase >= self.neutral_s and (in_phase % ACK_PERIOD_S) < ACK_PRESS_S
+            if acknowledge:
+                enable = {self.buttons.enable: 1}
+                s = replace(s, extra={**s.extra, "ack_t": t_s})
         y = {"forward": self.deflection, "back": -self.deflection}.get(s.phase, 0.0)
         return s, JoystickCommand(0.0, y, enable)
 

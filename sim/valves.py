@@ -4,6 +4,8 @@ Contract (the real valve controller's, and the sim's): a section goes neutral (s
 valid setpoint frame for it has arrived within setpoint_timeout_s; a frame with FailSafe set or state
 BLOCK/FLOAT means spool 0; a frame that fails decoding (CRC, length, range, consistency) is ignored and
 counted. With check_counter, a repeated counter is a stale frame: ignored (it does not refresh the timeout).
+After a timeout, and at power-up, a section stays neutral until a valid frame commands spool 0: it never
+jumps back into a moving command.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ class ValveController:
     last_frame_s: tuple[float | None, float | None, float | None] = (None, None, None)
     last_counter: tuple[int | None, int | None, int | None] = (None, None, None)
     timed_out: tuple[bool, bool, bool] = (False, False, False)
+    latched: tuple[bool, bool, bool] = (True, True, True)
+    """Neutral until a valid spool-0 frame: at power-up and after a timeout (the contract's rules 1 and 4)."""
     timeouts: tuple[int, int, int] = (0, 0, 0)
     """Times each section went neutral because its setpoints stopped (after having had one)."""
     accepted: tuple[int, int, int] = (0, 0, 0)
@@ -67,9 +71,11 @@ def receive(ctrl: ValveController, now_s: float, decoded: Decoded) -> ValveContr
             return ctrl
     safe = decoded.failsafe or decoded.state is ValveState.BLOCK
     spool = 0 if safe or decoded.state is ValveState.FLOAT else int(decoded.spool_permille)
+    latched = ctrl.latched[i] and spool != 0
     return replace(
         ctrl,
-        spool_permille=_set(ctrl.spool_permille, i, spool),
+        spool_permille=_set(ctrl.spool_permille, i, 0 if latched else spool),
+        latched=_set(ctrl.latched, i, latched),
         last_frame_s=_set(ctrl.last_frame_s, i, now_s),
         last_counter=_set(ctrl.last_counter, i, decoded.counter),
         timed_out=_set(ctrl.timed_out, i, False),
@@ -93,6 +99,7 @@ def outputs(ctrl: ValveController, now_s: float) -> tuple[ValveController, tuple
                 timeouts[i] += 1
     if timed_out == list(ctrl.timed_out):
         return ctrl, tuple(spools)  # type: ignore[return-value]
-    ctrl = replace(ctrl, timed_out=tuple(timed_out), timeouts=tuple(timeouts),
+    latched = tuple(lt or to for lt, to in zip(ctrl.latched, timed_out))
+    ctrl = replace(ctrl, timed_out=tuple(timed_out), timeouts=tuple(timeouts), latched=latched,
                    spool_permille=tuple(0 if to else s for s, to in zip(ctrl.spool_permille, timed_out)))
     return ctrl, tuple(spools)  # type: ignore[return-value]

@@ -118,3 +118,32 @@ def test_frame_counts_agree_between_the_two_nodes(sessions, name):
     assert r.frames_gateway_tx == pytest.approx(cycles * (3 + 0.1 + 0.01 * 2), rel=0.01)
     # the sim sends 3 sensor frames per 10 ms and BJM1 every 20 ms
     assert r.frames_sim_tx == pytest.approx(r.duration_s / 0.010 * 3.5, rel=0.01)
+
+
+def test_nodes_coming_up_late_fault_then_recover_only_through_the_operator(machine):
+    """The gateway boots 3 s before the machine: start-up timeouts latch; the operator's neutral + enable clears them."""
+    from gateway.config import GatewayConfig
+    from gateway.core import GatewayCore
+    from sim.scenarios import build_node
+
+    core = GatewayCore(GatewayConfig(), machine)
+    node = build_node("approach", machine=machine)
+    late_s, gw_in, sim_in, states = 3.0, [], [], []
+    for k in range(int(12.0 / 0.002)):
+        t = k * 0.002
+        if t >= late_s:
+            gw_in += [(f.arbitration_id, f.data, True) for f in node.step(t - late_s, sim_in)]
+            sim_in = []
+        if k % 5 == 0:
+            out = core.step(t, gw_in)
+            gw_in = []
+            if t >= late_s:
+                sim_in = [(f.arbitration_id, f.data) for f in out]
+            name = core.report.state.name
+            if not states or states[-1][1] != name:
+                states.append((t, name))
+    names = [n for _, n in states]
+    assert names[:4] == ["INIT", "FAULT", "READY", "ACTIVE"]
+    fault_t = states[1][0]
+    assert fault_t == pytest.approx(2.0 + 0.01, abs=0.011)
+    assert node.pose.cgd_x_m > 5.0

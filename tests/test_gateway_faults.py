@@ -558,3 +558,15 @@ def test_boot_with_stick_deflected_waits_for_neutral_then_enable(machine):
     assert _first_cycle_receiving(rig, press, enable=True).report.state == GatewayState.ACTIVE
     rig.run_until(lambda c: any(valve_spools(rig.db, c.sent)), 0.5, PUSH)
     assert not rig.last.report.active_faults
+
+
+@pytest.mark.parametrize("raw, fault", [(1022, Fault.JOYSTICK_ERROR), (1023, Fault.JOYSTICK_NOT_AVAILABLE)])
+def test_a_bad_joystick_frame_followed_by_a_good_one_in_the_same_cycle_still_faults(machine, raw, fault):
+    """Every BJM1 of a cycle is checked for 1022/1023, not only the latest one the cycle keeps."""
+    rig = Rig(machine)
+    rig.to_moving()
+    bad = rig.db.encode_joystick(0.0, 1.0, {ENABLE: 1}, y_raw_override=raw)
+    good = rig.db.encode_joystick(0.0, 1.0, {ENABLE: 1})
+    c = rig.cycle([(bad.arbitration_id, bad.data, True), (good.arbitration_id, good.data, True)])
+    assert c.report.state == GatewayState.FAULT and fault in c.report.active_faults
+    assert valve_spools(rig.db, c.sent) == (0, 0, 0)

@@ -151,8 +151,12 @@ def valve_frame(section: int, spool: int, counter: int = 0, *, failsafe: bool = 
     return DB.encode_valve(section, spool, state, failsafe, counter)
 
 
+ARMED = dict(latched=(False, False, False))
+"""A valve controller that has already seen its spool-0 frames (past power-up)."""
+
+
 def test_valve_setpoint_is_applied_and_times_out():
-    ctrl = valves.ValveController()
+    ctrl = valves.ValveController(**ARMED)
     ctrl = valves.receive(ctrl, 0.0, DB.decode(*valve_frame(1, -400)))
     ctrl, spools = valves.outputs(ctrl, 0.05)
     assert spools == (0, -400, 0)
@@ -163,11 +167,14 @@ def test_valve_setpoint_is_applied_and_times_out():
     ctrl, _ = valves.outputs(ctrl, 0.5)
     assert ctrl.timeouts == (0, 1, 0)
     ctrl = valves.receive(ctrl, 0.6, DB.decode(*valve_frame(1, 300, 1)))
-    assert valves.outputs(ctrl, 0.61)[1] == (0, 300, 0)
+    assert valves.outputs(ctrl, 0.61)[1] == (0, 0, 0)
+    ctrl = valves.receive(ctrl, 0.62, DB.decode(*valve_frame(1, 0, 2)))
+    ctrl = valves.receive(ctrl, 0.63, DB.decode(*valve_frame(1, 300, 3)))
+    assert valves.outputs(ctrl, 0.64)[1] == (0, 300, 0)
 
 
 def test_bad_valve_frames_are_ignored_and_counted():
-    ctrl = valves.receive(valves.ValveController(), 0.0, DB.decode(*valve_frame(0, 500)))
+    ctrl = valves.receive(valves.ValveController(**ARMED), 0.0, DB.decode(*valve_frame(0, 500)))
     good = valve_frame(0, 900, 1)
     bad_crc = good.data[:7] + bytes([good.data[7] ^ 0x55])
     ctrl = valves.receive(ctrl, 0.01, DB.decode(good.arbitration_id, bad_crc))
@@ -452,7 +459,7 @@ def test_node_frame_rates_and_valves_move_the_machine(machine):
     x0 = node.pose.cgd_x_m
     for k in range(300):
         t = k * 0.001
-        rx = [valve_frame(1, -600, (k // 10) % 16)] if k % 10 == 0 and k < 200 else []
+        rx = [valve_frame(1, -600 if k else 0, (k // 10) % 16)] if k % 10 == 0 and k < 200 else []
         ids += [f.arbitration_id for f in node.step(t, rx)]
     assert ids.count(BOOM_ID) == 30 and ids.count(JOY_ID) == 15
     assert node.pose.cgd_x_m > x0 + 0.1
@@ -460,7 +467,7 @@ def test_node_frame_rates_and_valves_move_the_machine(machine):
     arrays = node.trace.arrays()
     assert arrays["cgd_x_m"].shape == (300,) and arrays["cgd_x_m"][-1] == pytest.approx(node.pose.cgd_x_m)
     expected_v = velocity_for_flow_m_s(machine.cylinders[1], machine_valves(machine)[1].flow_l_min(-600))
-    lag = 1.0 - math.exp(-arrays["t_s"][199] / 0.060)
+    lag = 1.0 - math.exp(-(arrays["t_s"][199] - 0.010) / 0.060)
     assert arrays["velocity_m_s"][199, 1] == pytest.approx(expected_v * lag, rel=0.01)
 
 
@@ -514,3 +521,33 @@ def test_cli_runs_on_the_virtual_bus():
     summary = json.loads(r.stdout)
     assert summary["operator_phase"] in ("neutral", "enable", "forward")
     assert summary["stats"]["sensor_ticks"] >= 40 and summary["faults_affected"] == {"drop:boom": 10}
+
+
+def test_valve_controller_stays_neutral_after_timeout_until_a_zero_frame():
+    from gateway.codec import GatewayDatabase, ValveState
+    from sim import valves
+
+    db = GatewayDatabase()
+
+    def frame(spool, counter):
+        state = ValveState.EXTEND if spool > 0 else ValveState.BLOCK
+        f = db.encode_valve(0, spool, state, False, counter)
+        return db.decode(f.arbitration_id, f.data)
+
+    ctrl = valves.ValveController()
+    ctrl = valves.receive(ctrl, 0.0, frame(500, 0))
+    ctrl, spools = valves.outputs(ctrl, 0.0)
+    assert spools[0] == 0, "power-up: a moving command before any spool-0 frame is not run"
+    ctrl = valves.receive(ctrl, 0.01, frame(0, 1))
+    ctrl = valves.receive(ctrl, 0.02, frame(500, 2))
+    ctrl, spools = valves.outputs(ctrl, 0.02)
+    assert spools[0] == 500
+    ctrl, spools = valves.outputs(ctrl, 0.2)
+    assert spools[0] == 0 and ctrl.timeouts[0] == 1
+    ctrl = valves.receive(ctrl, 0.21, frame(500, 3))
+    ctrl, spools = valves.outputs(ctrl, 0.21)
+    assert spools[0] == 0, "after a timeout the section waits for a spool-0 frame"
+    ctrl = valves.receive(ctrl, 0.22, frame(0, 4))
+    ctrl = valves.receive(ctrl, 0.23, frame(400, 5))
+    ctrl, spools = valves.outputs(ctrl, 0.23)
+    assert spools[0] == 400
