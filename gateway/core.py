@@ -35,6 +35,11 @@ REJECTED_KEPT = 256
 """How many of the latest rejected frames the core keeps for inspection (bounded: no growth under a flood)."""
 JOYSTICK_ERROR_RAW = 1022
 JOYSTICK_NOT_AVAILABLE_RAW = 1023
+RESPONSE_MIN_COMMAND_M_S = 0.03
+RESPONSE_MIN_SHARE = 0.25
+RESPONSE_TIMEOUT_S = 0.25
+"""A rod commanded at >= 0.03 m/s that moves at under a quarter of that, in its direction, for 0.25 s is not
+responding: a stuck valve or cylinder, or a position sensor frozen at a speed too low for its gate."""
 STROKE_TOLERANCE_M = 0.005
 """A rod reading this far outside 0..stroke is a position outside the stroke (sensor or mechanics fault)."""
 
@@ -108,6 +113,9 @@ class GatewayCore:
         self.estimators = [CylinderEstimator(cfg.estimator) for _ in range(3)]
         self.counter_checks = [CounterCheck() for _ in range(3)]
         self.last_sensor: list[tuple[float, float] | None] = [None, None, None]
+        self.commanded_rods: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.response_timeout_s = RESPONSE_TIMEOUT_S
+        self.lagging_since: list[float | None] = [None, None, None]
         self.supervisor = safety.SupervisorState()
         self.co_state = co.CoordinatorState()
         self.mode = ActiveMode.COORDINATED
@@ -207,13 +215,27 @@ class GatewayCore:
                 neutral=js.valid and js.neutral, enable_pressed=js.pressed(b.enable),
                 mode_toggle_pressed=js.pressed(b.mode_toggle))
         sensors = []
-        for est, cyl in zip(self.estimators, self.machine.cylinders):
+        for i, (est, cyl) in enumerate(zip(self.estimators, self.machine.cylinders)):
             rod = est.rod_m
             in_stroke = (not est.initialised) or (-STROKE_TOLERANCE_M <= rod <= cyl.stroke_m + STROKE_TOLERANCE_M)
             sensors.append(safety.SensorInput(age_s=est.age_s(now_s), innovation_fault=est.innovation_fault,
-                                              in_stroke=in_stroke))
+                                              in_stroke=in_stroke, responding=self._responding(i, now_s)))
         return safety.CycleInputs(now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
                                   command_finite=command_finite, compute_ok=compute_ok)
+
+    def _responding(self, i: int, now_s: float) -> bool:
+        """False once rod i has lagged far behind its command for RESPONSE_TIMEOUT_S (see the constants)."""
+        cmd = self.commanded_rods[i]
+        est = self.estimators[i]
+        if abs(cmd) < RESPONSE_MIN_COMMAND_M_S or not est.initialised:
+            self.lagging_since[i] = None
+            return True
+        if math.copysign(1.0, cmd) * est.velocity_m_s >= RESPONSE_MIN_SHARE * abs(cmd):
+            self.lagging_since[i] = None
+            return True
+        if self.lagging_since[i] is None:
+            self.lagging_since[i] = now_s
+        return now_s - self.lagging_since[i] < self.response_timeout_s
 
     def _pose(self) -> co.Pose | None:
         """The filtered pose, or None until every sensor has been seen."""
@@ -247,6 +269,8 @@ class GatewayCore:
 
     def step(self, now_s: float, frames: Iterable[tuple[int, bytes, bool]]) -> list[Frame]:
         """One gateway cycle at time now_s (s, monotonic) with the frames received since the last one."""
+        if not math.isfinite(now_s):
+            return self._clock_fault(now_s)
         dt = self.config.loop.cycle_s if self.last_cycle_s is None else max(0.0, now_s - self.last_cycle_s)
         self.last_cycle_s = now_s
         for est in self.estimators:
@@ -268,6 +292,7 @@ class GatewayCore:
         moving = decision.motion_allowed and out is not None and finite
         spools = self._clamp(pose, out.spool_permille) if moving else co.NEUTRAL  # type: ignore[union-attr]
         self.co_state = new_co if moving else co.reset(self.co_state)
+        self.commanded_rods = tuple(out.rod_velocity_m_s) if (moving and out is not None) else (0.0, 0.0, 0.0)  # type: ignore[assignment]
         state = GatewayState(int(decision.state))
         if self.report is None or state != self.report.state or decision.active_faults != self.report.active_faults:
             faults = ", ".join(f"{f.name} (SPN {f.spn} FMI {f.fmi})" for f in sorted(decision.active_faults,
@@ -282,6 +307,17 @@ class GatewayCore:
                                   dict(out.caps) if (moving and out is not None) else {},
                                   out.cgd_velocity_m_s if (moving and out is not None) else (0.0, 0.0))
         return self._transmit(now_s, decision, spools, state, pose, cap, flags, rec)
+
+    def _clock_fault(self, now_s: float) -> list[Frame]:
+        """A non-finite clock reading: nothing can be timed, so NOT_FINITE, neutral, and the frames wait."""
+        inputs = safety.CycleInputs(now_s, command_finite=False)
+        self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
+        self.co_state = co.reset(self.co_state)
+        self.commanded_rods = (0.0, 0.0, 0.0)
+        state = GatewayState(int(decision.state))
+        self.report = CycleReport(now_s, state, self.mode, co.NEUTRAL, None, 0.0, 0, int(modes.Recommendation.FAULT),
+                                  decision.active_faults, {}, (0.0, 0.0))
+        return self.neutral_frames()
 
     def neutral_frames(self) -> list[Frame]:
         """Valve frames commanding neutral with the fail-safe bit: what the gateway sends when it stops."""

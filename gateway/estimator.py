@@ -13,6 +13,7 @@ at the price of a velocity noise of ≈ 12 mm/s rms on a 0.06 mm sensor.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,11 @@ class EstimatorConfig:
     """A measurement whose normalised innovation squared exceeds this is rejected."""
     max_consecutive_rejections: int = 5
     """This many rejections in a row raise the (latched) innovation fault."""
+    window_frames: int = 20
+    """Length of the sliding window for the second innovation rule."""
+    max_rejections_in_window: int = 6
+    """This many rejections among the last window_frames also raise it: a noise burst that lets the odd reading
+    through the gate never makes five in a row, but it cannot hide from a window."""
     timeout_s: float = 0.050
     """Age of the last accepted measurement beyond which the sensor is timed out (5 periods)."""
 
@@ -48,6 +54,8 @@ class EstimatorConfig:
             raise ValueError(f"EstimatorConfig values must be finite and > 0: {self}")
         if self.max_consecutive_rejections < 1:
             raise ValueError("max_consecutive_rejections must be >= 1")
+        if not 1 <= self.max_rejections_in_window <= self.window_frames:
+            raise ValueError("need 1 <= max_rejections_in_window <= window_frames")
 
 
 @dataclass(frozen=True)
@@ -96,6 +104,7 @@ class CylinderEstimator:
         self._Q = process_noise(config.dt_s, config.accel_psd_m2_s3)
         self._initialised = False
         self._rejections = 0
+        self._recent: deque[bool] = deque(maxlen=config.window_frames)
         self._fault = False
         self._last_accepted_s: float | None = None
 
@@ -108,6 +117,7 @@ class CylinderEstimator:
                               self.config.initial_velocity_std_m_s**2])
         self._initialised = True
         self._rejections = 0
+        self._recent.clear()
         self._fault = False
         self._last_accepted_s = now_s
 
@@ -139,13 +149,16 @@ class CylinderEstimator:
             return self._reject(nis if math.isfinite(nis) else math.inf)
         self._kf.update(z)
         self._rejections = 0
+        self._recent.append(False)
         self._last_accepted_s = now_s
         return UpdateResult(True, float(nis))
 
     def _reject(self, nis: float) -> UpdateResult:
         """Count a rejection and latch the innovation fault at the threshold."""
         self._rejections += 1
-        if self._rejections >= self.config.max_consecutive_rejections:
+        self._recent.append(True)
+        if (self._rejections >= self.config.max_consecutive_rejections
+                or sum(self._recent) >= self.config.max_rejections_in_window):
             self._fault = True
         return UpdateResult(False, float(nis))
 

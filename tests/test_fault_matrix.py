@@ -19,8 +19,8 @@ def rows() -> dict[str, fm.Row]:
     return {r.key: r for r in fm.run_matrix()}
 
 
-KNOWN_UNDETECTED = {"sensor_noise_5mm": "finding: a 5 mm σ noise burst on a boom sensor raises no fault (the NIS gate "
-                                       "widens with each rejection, so 5 rejections in a row never happen)"}
+KNOWN_UNDETECTED: dict[str, str] = {}
+"""Faults the gateway is known not to detect yet (each a strict xfail), with why."""
 FAULTS = [pytest.param(c.key, marks=pytest.mark.xfail(reason=KNOWN_UNDETECTED[c.key], strict=True))
           if c.key in KNOWN_UNDETECTED else c.key for c in fm.cases() if c.expect]
 

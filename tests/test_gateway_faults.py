@@ -42,7 +42,7 @@ from sim.operators import JoystickCommand
 
 from gateway_helpers import (
     ENABLE, ENABLED, NEUTRAL, PUSH, Cycle, Rig, bad_crc, counters_frames, dm1_messages, is_joystick,
-    is_sensor, map_frames, resealed_sensor, seal, valve_frames, valve_spools,
+    is_sensor, map_frames, resealed_sensor, seal, sensor_fields, valve_frames, valve_spools,
 )
 
 GatewayState = safety.State
@@ -174,7 +174,10 @@ def sensor_innovation(rig: Rig) -> Injection:
 
 def sensor_out_of_stroke(rig: Rig) -> Injection:
     """The boom reading drifts away smoothly (2 m/s^2 on the reading, capped at +0.25 m): the filter tracks it
-    (no gate rejection) until the estimate is more than 5 mm beyond the 1120 mm stroke."""
+    (no gate rejection) until the estimate is more than 5 mm beyond the 1120 mm stroke. The drift runs against
+    the boom's command, which the response check would catch first; it is switched off here to test this rule
+    alone (test_frozen_sensor_while_moving_is_caught tests the response check)."""
+    rig.core.response_timeout_s = math.inf
     t0 = rig.t
     stroke = rig.machine.cylinders[BOOM].stroke_m
     _tamper(rig, lambda f: is_sensor(rig.db, f, BOOM),
@@ -570,3 +573,25 @@ def test_a_bad_joystick_frame_followed_by_a_good_one_in_the_same_cycle_still_fau
     c = rig.cycle([(bad.arbitration_id, bad.data, True), (good.arbitration_id, good.data, True)])
     assert c.report.state == GatewayState.FAULT and fault in c.report.active_faults
     assert valve_spools(rig.db, c.sent) == (0, 0, 0)
+
+
+def test_frozen_sensor_while_moving_is_caught(machine):
+    """A boom reading frozen mid-motion: the filter may follow it as a deceleration, but the rod no longer follows
+    its command, so NOT_RESPONDING (or the innovation gate) stops the machine within half a second."""
+    rig = Rig(machine)
+    rig.to_moving()
+    frozen: dict[str, int] = {}
+
+    def freeze(t, f):
+        raw = frozen.setdefault("rod", sensor_fields(rig.db, f[1], "CylBoomPosition")["RodExtension"])
+        return resealed_sensor(rig.db, f, BOOM, raw_rod=raw)
+
+    t0 = rig.t
+    rig.tamper = map_frames(lambda f: is_sensor(rig.db, f, BOOM), freeze)
+    cycles = rig.run(0.6)
+    faulted = [c for c in cycles if c.report.state == GatewayState.FAULT]
+    assert faulted, "a frozen boom sensor during motion must fault"
+    first = faulted[0]
+    assert first.t - t0 <= 0.5
+    assert first.report.active_faults & {Fault.NOT_RESPONDING_BOOM, Fault.SENSOR_INNOVATION_BOOM}
+    assert valve_spools(rig.db, first.sent) == (0, 0, 0)
