@@ -46,10 +46,13 @@ class EstimatorConfig:
     through the gate never makes five in a row, but it cannot hide from a window."""
     timeout_s: float = 0.050
     """Age of the last accepted measurement beyond which the sensor is timed out (5 periods)."""
+    timing_jitter_s: float = 0.003
+    """How far a reading's real sampling time may lie from the cycle that uses it (bus and loop jitter): a rod
+    moving at v adds (v * jitter)^2 to the measurement variance, so a moving rod on a real bus is not gated out."""
 
     def __post_init__(self) -> None:
         positive = (self.measurement_std_m, self.accel_psd_m2_s3, self.dt_s,
-                    self.initial_velocity_std_m_s, self.nis_gate, self.timeout_s)
+                    self.initial_velocity_std_m_s, self.nis_gate, self.timeout_s, self.timing_jitter_s)
         if not all(math.isfinite(v) and v > 0.0 for v in positive):
             raise ValueError(f"EstimatorConfig values must be finite and > 0: {self}")
         if self.max_consecutive_rejections < 1:
@@ -97,7 +100,9 @@ class CylinderEstimator:
         self.config = config
         self._kf = KalmanFilter(dim_x=2, dim_z=1)
         self._kf.H = np.array([[1.0, 0.0]])
-        self._kf.R = np.array([[config.measurement_std_m**2]])
+        self._r0 = config.measurement_std_m**2
+        self._kf.R = np.array([[self._r0]])
+        self._since_accept_s = 0.0
         self._kf.inv = _inv_1x1
         self._model_dt_s = config.dt_s
         self._F = transition(config.dt_s)
@@ -118,6 +123,7 @@ class CylinderEstimator:
         self._initialised = True
         self._rejections = 0
         self._recent.clear()
+        self._since_accept_s = 0.0
         self._fault = False
         self._last_accepted_s = now_s
 
@@ -126,6 +132,10 @@ class CylinderEstimator:
         if not (math.isfinite(dt_s) and dt_s >= 0.0):
             raise ValueError(f"dt_s must be finite and >= 0, got {dt_s}")
         if not self._initialised or dt_s == 0.0:
+            return
+        self._since_accept_s += dt_s
+        if self._fault or self._since_accept_s > self.config.timeout_s:
+            self._kf.x[1, 0] = 0.0
             return
         if dt_s != self._model_dt_s:
             self._model_dt_s = dt_s
@@ -143,13 +153,16 @@ class CylinderEstimator:
             return self._reject(math.inf)
         x, P = self._kf.x, self._kf.P
         y = z[0, 0] - x[0, 0]
-        s = P[0, 0] + self._kf.R[0, 0]
+        r = self._r0 + (x[1, 0] * self.config.timing_jitter_s) ** 2
+        s = P[0, 0] + r
         nis = y * y / s
         if self._fault or not math.isfinite(nis) or nis > self.config.nis_gate:
             return self._reject(nis if math.isfinite(nis) else math.inf)
+        self._kf.R[0, 0] = r
         self._kf.update(z)
         self._rejections = 0
         self._recent.append(False)
+        self._since_accept_s = 0.0
         self._last_accepted_s = now_s
         return UpdateResult(True, float(nis))
 

@@ -27,6 +27,9 @@ from .errors import InputError
 from .j1939 import Frame
 
 LOG_SUFFIXES = (".log", ".blf", ".asc", ".csv")
+MAX_FRAMES_PER_CYCLE = 500
+"""A cycle reads at most this many frames (250 kbit/s carries ~20 per 10 ms); a flood beyond what any CAN bus
+carries then delays frames to the next cycle instead of stalling the cycle, and the timeouts act."""
 
 
 def open_bus(bus: BusConfig, *, receive_own_messages: bool = False) -> can.BusABC:
@@ -311,7 +314,7 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
                 stats.periods_s.append(now - last)
             last = now
             received = []
-            while True:
+            for _ in range(MAX_FRAMES_PER_CYCLE):
                 msg = bus.recv(timeout=0.0)
                 if msg is None:
                     break

@@ -1,4 +1,6 @@
-"""HIL: `cangen -g 0` floods vcan0 with ids the gateway does not know while the machine moves.
+"""HIL: `cangen -g 0.5` floods vcan0 at the full load of a 250 kbit/s bus (one 8-byte extended frame per
+~0.52 ms: vcan itself has no bit rate, so an unpaced `-g 0` would be ~30x what the machine's bus can carry)
+with ids the gateway does not know while the machine moves.
 
 The gateway must keep sending its setpoints on time and must not fault (unknown ids are counted, not
 faults); its GatewayCounters frame shows the count.  A separate reader (candump, kernel timestamps) measures
@@ -38,7 +40,7 @@ def test_flood_of_unknown_ids(bench, figures):
     t_before = time.time()
     time.sleep(FLOOD_S)
     n0, t0 = _tx_packets(bench.channel), time.time()
-    flood = bench.start("cangen", [need("cangen"), bench.channel, "-g", "0", "-e", "-I", FLOOD_ID, "-L", "8",
+    flood = bench.start("cangen", [need("cangen"), bench.channel, "-g", "0.5", "-e", "-I", FLOOD_ID, "-L", "8",
                                    "-D", "r", "-i"])
     time.sleep(FLOOD_S)
     flood.stop()
