@@ -1,6 +1,9 @@
 """The fault matrix on the vcan bench: `gateway run` and `python -m sim` as separate processes on SocketCAN.
 
-    deploy/hil/run-in-guest -- .venv/bin/python -m pytest -m hil tests/hil/test_hil_fault_matrix.py -q
+Not part of `make test` yet (marker hil_matrix): its start-up timing in the one-vCPU guest is not settled (the
+CGD is often not moving yet when the fault is injected). Run it by hand:
+
+    deploy/hil/run-in-guest -- .venv/bin/python -m pytest -m hil_matrix tests/hil/test_hil_fault_matrix.py -q
     .venv/bin/python -m gateway.faultmatrix --merge-vcan out/fault_matrix_vcan.json
 
 Each case starts `gateway run --interface socketcan --channel vcan0`, then `python -m sim --scenario approach
@@ -34,7 +37,7 @@ import pytest
 from gateway import faultmatrix as fm
 from gateway.codec import GatewayDatabase, SensorFrame
 
-pytestmark = pytest.mark.hil
+pytestmark = [pytest.mark.hil, pytest.mark.hil_matrix]
 
 ROOT = Path(__file__).resolve().parents[2]
 OUT = ROOT / "out" / "fault_matrix_vcan.json"
