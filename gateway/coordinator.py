@@ -240,7 +240,9 @@ class Coordinator:
                     diverter: bool) -> tuple[CoordinatorState, Output]:
         """One cycle of coordinated (CGD) control.
 
-        The kinematic layer runs once, at the measured pose for the operator's wanted velocity (steady phase):
+        A joystick back at neutral stops at once (valves centred, as when a lever is let go): the acceleration and
+        jerk limits shape every motion the operator asks for, never the stop. The kinematic layer runs once, at
+        the measured pose for the operator's wanted velocity (steady phase):
         that prediction sets the acceleration cap and every unfavourable-mode flag the cab sees. The command
         itself only needs rod velocities, from the link rates through the lever arms.
         """
@@ -248,6 +250,9 @@ class Coordinator:
         vmax = self.max_speed_m_s(diverter)
         want_vx = shape_axis(command.y, cfg.deadband, cfg.expo) * vmax
         want_vy = shape_axis(command.x, cfg.deadband, cfg.expo) * vmax
+        if want_vx == 0.0 and want_vy == 0.0:
+            return replace(reset(state), attitude_ref_rad=state.attitude_ref_rad), Output(
+                NEUTRAL, NEUTRAL, (0.0, 0.0), 1.0)
         steady = _steady_eval(self.machine, pose, want_vx, want_vy, self.pump_capacity_l_min(diverter))
         caps = {
             "accel": self.accel_cap(steady) if (want_vx or want_vy) else 1.0,
@@ -287,7 +292,8 @@ class Coordinator:
         """Manual mode: one lever per valve section (Y boom, X arm, buttons stand), as on a conventional machine.
 
         A full lever asks for the section's full flow; the rod velocity that gives is then held to the rod
-        acceleration limit and passed through the same stroke, reach and pump limits as coordinated motion.
+        acceleration limit (a lever let go stops its section at once) and passed through the same stroke, reach
+        and pump limits as coordinated motion.
         """
         cfg = self.config
         levers_in = (command.y, command.x, command.stand)
@@ -296,7 +302,8 @@ class Coordinator:
             flow = shape_axis(lever, cfg.deadband, cfg.manual_expo) * valve.flow_at_full_l_min
             wanted.append(velocity_for_flow_m_s(cyl, flow))
         step = cfg.manual_rod_accel_m_s2 * dt_s
-        rods = tuple(prev + max(-step, min(step, w - prev)) for prev, w in zip(state.rods_m_s, wanted))
+        rods = tuple(0.0 if w == 0.0 else prev + max(-step, min(step, w - prev))
+                     for prev, w in zip(state.rods_m_s, wanted))
         caps: dict[str, float] = {}
         levers = lever_arms_m(self.machine, pose.theta1, pose.theta2, pose.cgd_rad)
         w1 = rods[0] / float(levers[0])
