@@ -60,13 +60,13 @@ class SessionResult:
     frames_sim_tx: int
     rejected: dict[str, int]
     faults: list[str]
+    """Every fault that was active at any time in the session."""
     final_state: str
     trace: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly summary (no arrays)."""
-        out = {k: v for k, v in self.__dict__.items() if k != "trace"}
-        return out
+        return {k: v for k, v in self.__dict__.items() if k != "trace"}
 
 
 def _drain(bus: can.BusABC) -> list[tuple[int, bytes, bool]]:
@@ -109,6 +109,7 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
     per_cycle = max(1, round(config.loop.cycle_s / SIM_STEP_S))
     rec: dict[str, list] = {k: [] for k in ("t", "state", "spool", "cap", "reach_cap", "flags", "x", "y")}
     gw_rx = gw_tx = 0
+    seen_faults: set[str] = set()
     start_wall = time.monotonic()
     tick = 0
     next_progress = 0.0
@@ -135,6 +136,7 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
                     for f in out:
                         log.write(t, f.arbitration_id, f.data, True, False)
                 r = core.report
+                seen_faults.update(f.name for f in r.active_faults)
                 rec["t"].append(t)
                 rec["state"].append(int(r.state))
                 rec["spool"].append(r.spool_permille)
@@ -155,12 +157,13 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
         sim_bus.shutdown()
         if log is not None:
             log.close()
-    return _measure(name, scenario, speed_mode, machine, config, core, node, rec, gw_rx, gw_tx, tick * SIM_STEP_S)
+    return _measure(name, scenario, speed_mode, machine, config, core, node, rec, gw_rx, gw_tx, tick * SIM_STEP_S,
+                    seen_faults)
 
 
 def _measure(name: str, scenario: str, speed_mode: str, machine: Machine, config: GatewayConfig,
              core: GatewayCore, node: Any, rec: dict[str, list], gw_rx: int, gw_tx: int,
-             duration_s: float) -> SessionResult:
+             duration_s: float, seen_faults: set[str]) -> SessionResult:
     """Approach time, vertical deviation, reach, rod peaks and frame counts from the two nodes' records."""
     tr = node.trace.arrays()
     t, x, y = tr["t_s"], tr["cgd_x_m"], tr["cgd_y_m"]
@@ -192,7 +195,7 @@ def _measure(name: str, scenario: str, speed_mode: str, machine: Machine, config
     reach_cap = np.asarray(rec["reach_cap"])
     capped = np.flatnonzero(reach_cap < 0.999)
     rx = np.asarray(rec["x"])
-    faults = sorted({f.name for r in [core.report] if r for f in r.active_faults})
+    faults = sorted(seen_faults)
     predicted = predicted_approach_s(machine, config) if scenario.startswith("approach") else None
     arrays = {
         "t_s": t, "cgd_x_m": x, "cgd_y_m": y, "extension_m": tr["extension_m"].reshape(-1, 3),
