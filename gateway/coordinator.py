@@ -17,11 +17,11 @@ import math
 from dataclasses import dataclass, field, replace
 
 from .kinematics import modes
-from .kinematics.cylinders import joint_angles_from_lengths, lever_arms_m, rod_velocities_m_s
+from .kinematics.cylinders import flow_l_min, joint_angles_from_lengths, lever_arms_m, rod_velocities_m_s
 from .kinematics.evaluate import Evaluation, evaluate_joints
 from .kinematics.geometry import Machine
 from .kinematics.rates import link_rates
-from .valve import M3_S_TO_L_MIN, ValveCharacteristic, machine_valves, velocity_for_flow_m_s
+from .valve import ValveCharacteristic, machine_valves, velocity_for_flow_m_s
 
 NEUTRAL: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -262,7 +262,7 @@ class Coordinator:
         tvx, tvy = want_vx * factor, want_vy * factor
         vx, ax = _rate_limit(state.vx_m_s, state.ax_m_s2, tvx, dt_s, cfg.max_accel_m_s2, cfg.max_jerk_m_s3)
         vy, ay = _rate_limit(state.vy_m_s, state.ay_m_s2, tvy, dt_s, cfg.max_accel_m_s2, cfg.max_jerk_m_s3)
-        cap_x, cap_y = self.reach_cap(pose, vx, vy)
+        cap_x, _ = self.reach_cap(pose, vx, vy)
         if abs(vx) > cap_x:
             caps["reach"] = cap_x / abs(vx)
             vx = math.copysign(cap_x, vx)
@@ -335,8 +335,7 @@ class Coordinator:
 
     def _to_spools(self, rods: tuple[float, ...], diverter: bool) -> tuple[tuple[float, float, float], tuple[float, ...], float]:
         """Rod velocities -> flows -> one common pump scale -> spools through each section's characteristic."""
-        flows = [(piston if v >= 0.0 else annulus) * v * M3_S_TO_L_MIN
-                 for (piston, annulus), v in zip(self.machine.areas_m2, rods)]
+        flows = flow_l_min(self.machine, rods)  # type: ignore[arg-type]
         total = abs(flows[0]) + abs(flows[1]) + abs(flows[2])
         cap = self.pump_capacity_l_min(diverter)
         scale = 1.0

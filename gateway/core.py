@@ -88,10 +88,22 @@ def _all_finite(command: co.Command, pose: co.Pose | None, out: co.Output | None
     return all(math.isfinite(v) for v in values)
 
 
+def _joystick_condition(d: JoystickFrame) -> tuple[bool, bool]:
+    """(error, not available) of one BJM1: 1022 or an invalid frame is an error, 1023 not available;
+    an out-of-range position is neither (it is an integrity event of its own)."""
+    raws = (d.x_raw, d.y_raw)
+    not_available = JOYSTICK_NOT_AVAILABLE_RAW in raws
+    error = JOYSTICK_ERROR_RAW in raws or (not d.valid and not not_available
+                                           and d.reason is not RejectReason.OUT_OF_RANGE)
+    return error, not_available
+
+
 @dataclass
 class _JoystickSeen:
     frame: JoystickFrame | None = None
     at_s: float | None = None
+    error: bool = False
+    not_available: bool = False
 
 
 @dataclass
@@ -151,11 +163,9 @@ class GatewayCore:
                     if source in safety.CYLINDERS:
                         self.counter_checks[safety.CYLINDERS.index(source)].reset()
             elif isinstance(d, JoystickFrame):
-                self.joystick = _JoystickSeen(d, now_s)
-                raws = (d.x_raw, d.y_raw)
-                self._js_not_available |= JOYSTICK_NOT_AVAILABLE_RAW in raws
-                self._js_error |= JOYSTICK_ERROR_RAW in raws or (
-                    not d.valid and d.reason not in (RejectReason.NOT_AVAILABLE, RejectReason.OUT_OF_RANGE))
+                self.joystick = _JoystickSeen(d, now_s, *_joystick_condition(d))
+                self._js_error |= self.joystick.error
+                self._js_not_available |= self.joystick.not_available
                 if d.reason is RejectReason.OUT_OF_RANGE:
                     self.counters[RejectReason.OUT_OF_RANGE] += 1
                     events.append(safety.IntegrityEvent(safety.Source.JOYSTICK, safety.EventKind.OUT_OF_RANGE))
@@ -206,12 +216,9 @@ class GatewayCore:
         if js is None:
             joystick = safety.JoystickInput()
         else:
-            raws = (js.x_raw, js.y_raw)
-            na = JOYSTICK_NOT_AVAILABLE_RAW in raws
-            error = (not js.valid) and not na and js.reason is not RejectReason.OUT_OF_RANGE
             joystick = safety.JoystickInput(
-                age_s=now_s - self.joystick.at_s, error=error or JOYSTICK_ERROR_RAW in raws or self._js_error,
-                not_available=na or self._js_not_available,
+                age_s=now_s - self.joystick.at_s, error=self.joystick.error or self._js_error,
+                not_available=self.joystick.not_available or self._js_not_available,
                 neutral=js.valid and js.neutral, enable_pressed=js.pressed(b.enable),
                 mode_toggle_pressed=js.pressed(b.mode_toggle))
         sensors = []

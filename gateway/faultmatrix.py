@@ -698,7 +698,7 @@ def virtual_section(rows: Sequence[Row]) -> str:
 
 
 def vcan_section(doc: dict) -> str:
-    rows = [Row(**{k: (tuple(v) if k == "dm1" and False else v) for k, v in r.items()}) for r in doc["rows"]]
+    rows = [Row(**r) for r in doc["rows"]]
     for r in rows:
         r.dm1 = [tuple(d) for d in r.dm1]  # type: ignore[misc]
     return (f"## vcan bench (SocketCAN `vcan0` in the UML guest, separate processes, real time)\n\n"

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .kinematics.cylinders import M3_S_TO_L_MIN
 from .kinematics.geometry import Cylinder, Machine
 
 SPOOL_FULL = 1000.0
-M3_S_TO_L_MIN = 60_000.0
 
 
 @dataclass(frozen=True)
@@ -42,14 +42,8 @@ class ValveCharacteristic:
         return s if flow_l_min > 0 else -s
 
 
-def flow_for_velocity_l_min(cylinder: Cylinder, velocity_m_s: float) -> float:
-    """Eq. 7 for one cylinder: signed flow (L/min) that moves the rod at velocity_m_s."""
-    area = cylinder.piston_area_m2 if velocity_m_s >= 0.0 else cylinder.annulus_area_m2
-    return area * velocity_m_s * M3_S_TO_L_MIN
-
-
 def velocity_for_flow_m_s(cylinder: Cylinder, flow_l_min: float) -> float:
-    """Inverse of eq. 7: rod velocity (m/s) that a signed flow (L/min) gives."""
+    """Inverse of eq. 7 (kinematics.cylinders.flow_l_min): rod velocity (m/s) that a signed flow (L/min) gives."""
     area = cylinder.piston_area_m2 if flow_l_min >= 0.0 else cylinder.annulus_area_m2
     return flow_l_min / M3_S_TO_L_MIN / area
 

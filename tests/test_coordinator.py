@@ -11,7 +11,7 @@ from gateway.kinematics import load_machine
 from gateway.kinematics.cylinders import cylinder_lengths, lever_arms_m
 from gateway.kinematics.inverse import solve_position
 from gateway.kinematics.modes import Mode
-from gateway.valve import flow_for_velocity_l_min
+from gateway.kinematics.cylinders import flow_l_min
 
 M = load_machine()
 Y = M.approach.height_m
@@ -132,7 +132,7 @@ def test_pump_scaling_keeps_the_rod_velocity_ratio():
     coord = co.Coordinator(M)
     rods = (0.24, -0.30, 0.20)
     spools, scaled, scale = coord._to_spools(rods, False)
-    total = sum(abs(flow_for_velocity_l_min(c, v)) for c, v in zip(M.cylinders, scaled))
+    total = sum(abs(q) for q in flow_l_min(M, scaled))
     assert scale < 1.0
     assert total == pytest.approx(M.hydraulics.pump_flow_l_min, rel=1e-9)
     for a, b in zip(rods, scaled):

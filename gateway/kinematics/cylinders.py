@@ -17,13 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import LINK_BASE, LINK_CGD, Machine
+from .geometry import CHILD_LINK, PARENT_LINK, Machine
 from .rates import LinkRates
 
 M3_S_TO_L_MIN = 60_000.0
 TWO_PI = 2.0 * np.pi
-PARENT = (LINK_BASE, 1, 2)
-CHILD = (1, 2, LINK_CGD)
 
 Triple = tuple[Any, Any, Any]
 
@@ -100,8 +98,8 @@ def cylinder_lengths(machine: Machine, theta1, theta2, cgd_rad=None) -> Triple:
     poses = _link_poses(machine, theta1, theta2, machine.cgd_attitude_rad if cgd_rad is None else cgd_rad)
     out = []
     for i, cyl in enumerate(machine.cylinders):
-        px, py, _, _ = _point(poses[PARENT[i]], cyl.base_local_m)
-        qx, qy, _, _ = _point(poses[CHILD[i]], cyl.rod_local_m)
+        px, py, _, _ = _point(poses[PARENT_LINK[i]], cyl.base_local_m)
+        qx, qy, _, _ = _point(poses[CHILD_LINK[i]], cyl.rod_local_m)
         dx, dy = qx - px, qy - py
         out.append(np.sqrt(dx * dx + dy * dy))
     return tuple(out)  # type: ignore[return-value]
@@ -118,10 +116,10 @@ def cylinder_motion(machine: Machine, theta1, theta2, rates: LinkRates, point: t
     lrates = _link_rates(machine, poses, rates, point, cgd_omega, cgd_eps)
     cols: list[list] = [[] for _ in range(10)]
     for i, cyl in enumerate(machine.cylinders):
-        px, py, prx, pry = _point(poses[PARENT[i]], cyl.base_local_m)
-        qx, qy, qrx, qry = _point(poses[CHILD[i]], cyl.rod_local_m)
-        pvx, pvy, pax, pay, pjx, pjy = _point_rates(lrates[PARENT[i]], prx, pry)
-        qvx, qvy, qax, qay, qjx, qjy = _point_rates(lrates[CHILD[i]], qrx, qry)
+        px, py, prx, pry = _point(poses[PARENT_LINK[i]], cyl.base_local_m)
+        qx, qy, qrx, qry = _point(poses[CHILD_LINK[i]], cyl.rod_local_m)
+        pvx, pvy, pax, pay, pjx, pjy = _point_rates(lrates[PARENT_LINK[i]], prx, pry)
+        qvx, qvy, qax, qay, qjx, qjy = _point_rates(lrates[CHILD_LINK[i]], qrx, qry)
         dx, dy = qx - px, qy - py
         vx, vy = qvx - pvx, qvy - pvy
         ax, ay = qax - pax, qay - pay

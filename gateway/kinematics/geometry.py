@@ -28,8 +28,10 @@ CYLINDER_NAMES: tuple[str, str, str] = ("boom", "arm", "stand")
 """The three cylinders in the order every array in the kinematic layer uses."""
 
 LINK_BASE, LINK_BOOM, LINK_ARM, LINK_CGD = 0, 1, 2, 3
-PARENT_LINK = np.array([LINK_BASE, LINK_BOOM, LINK_ARM])
-CHILD_LINK = np.array([LINK_BOOM, LINK_ARM, LINK_CGD])
+PARENT_LINK: tuple[int, int, int] = (LINK_BASE, LINK_BOOM, LINK_ARM)
+"""The link carrying each cylinder's base hinge (boom, arm, stand order)."""
+CHILD_LINK: tuple[int, int, int] = (LINK_BOOM, LINK_ARM, LINK_CGD)
+"""The link carrying each cylinder's rod hinge."""
 
 DEFAULT_MACHINE_FILE = "lp19.toml"
 MIN_LEVER_M = 0.05
