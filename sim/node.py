@@ -18,7 +18,6 @@ from gateway.codec import (
     GatewayDatabase,
     GatewayState,
     OtherFrame,
-    Rejected,
 )
 
 from gateway.kinematics.cylinders import joint_angles_from_lengths
@@ -95,21 +94,14 @@ class Trace:
 
 
 def gateway_view(db: GatewayDatabase, arbitration_id: int, data: bytes) -> GatewayView | None:
-    """What the cab display shows from one GatewayStatus frame; None for any other frame.
+    """What the cab display shows from one GatewayStatus frame; None for any other (or a rejected) frame.
 
-    A status with no CGD estimate (raw -32768) is Rejected by GatewayDatabase.decode (out of range); the
-    state and mode are still read from it through the DBC so the operator can see READY.
+    A status with no CGD estimate carries raw -32768 in CgdX/CgdY, which the display shows as no position.
     """
     decoded = db.decode(arbitration_id, data)
-    if isinstance(decoded, OtherFrame) and decoded.message_name == STATUS_MESSAGE:
-        signals = decoded.signals
-    elif isinstance(decoded, Rejected) and decoded.message_name == STATUS_MESSAGE and len(data) == 8:
-        try:
-            signals = db.db.get_message_by_name(STATUS_MESSAGE).decode(bytes(data), decode_choices=False)
-        except Exception:
-            return None
-    else:
+    if not (isinstance(decoded, OtherFrame) and decoded.message_name == STATUS_MESSAGE):
         return None
+    signals = decoded.signals
     try:
         state, mode = GatewayState(int(signals["GatewayState"])), ActiveMode(int(signals["ActiveMode"]))
     except ValueError:
