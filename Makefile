@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine:
 #   make bench   - gateway + simulated machine + scripted operator on the in-process virtual bus
-#   make test    - the test suite (what .ci/run calls), then the HIL tests on vcan0 (deploy/hil/test-hil)
+#   make test    - the HIL tests on vcan0 (deploy/hil/test-hil; advisory unless LP19_HIL_STRICT=1), then the test suite (what .ci/run calls)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
@@ -17,8 +17,8 @@ bench: $(STAMP)
 	$(BIN)/gateway bench
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
 	deploy/hil/test-hil $(BIN)/python
+	$(BIN)/python -m pytest -q
 
 analyze: $(STAMP)
 	$(BIN)/gateway analyze --speed 0.39
