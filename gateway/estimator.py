@@ -88,9 +88,50 @@ def process_noise(dt_s: float, accel_psd_m2_s3: float) -> np.ndarray:
                                        [dt_s**2 / 2.0, dt_s]])
 
 
-def _inv_1x1(s: np.ndarray) -> np.ndarray:
-    """Inverse of the 1x1 innovation covariance; filterpy's `inv` hook, 5x cheaper than np.linalg.inv here."""
-    return 1.0 / s
+def _entries(m: np.ndarray) -> tuple[float, float, float, float]:
+    """The four entries of a 2x2 matrix as Python floats, row by row."""
+    (a, b), (c, d) = m.tolist()
+    return a, b, c, d
+
+
+def predict_2state(x: np.ndarray, P: np.ndarray, dt_s: float, q: tuple[float, float, float, float]) -> None:
+    """filterpy's KalmanFilter.predict for F = transition(dt_s) and Q = q, in place on x (2, 1) and P (2, 2).
+
+    Closed form in scalar floats: predict() took ~7 µs through filterpy's matrix products, ~1.5 µs this way.
+    x = F x, P = F P F' + Q.
+    """
+    (x0,), (x1,) = x.tolist()
+    (p00, p01), (p10, p11) = P.tolist()
+    f00 = p00 + dt_s * p10
+    f01 = p01 + dt_s * p11
+    x[0, 0] = x0 + dt_s * x1
+    P[0, 0] = f00 + f01 * dt_s + q[0]
+    P[0, 1] = f01 + q[1]
+    P[1, 0] = p10 + p11 * dt_s + q[2]
+    P[1, 1] = p11 + q[3]
+
+
+def update_2state(x: np.ndarray, P: np.ndarray, z_m: float, r_m2: float) -> None:
+    """filterpy's KalmanFilter.update for H = [1, 0] and R = [[r_m2]], in place on x (2, 1) and P (2, 2).
+
+    Closed form in scalar floats, with filterpy's Joseph form P = (I - KH) P (I - KH)' + K R K' (stable for
+    any gain); update() took ~22 µs through filterpy (with its bookkeeping copies), ~3 µs this way.
+    """
+    (x0,), (x1,) = x.tolist()
+    (p00, p01), (p10, p11) = P.tolist()
+    s = p00 + r_m2
+    k0 = p00 / s
+    k1 = p10 / s
+    y = z_m - x0
+    x[0, 0] = x0 + k0 * y
+    x[1, 0] = x1 + k1 * y
+    a = 1.0 - k0
+    a00, a01 = a * p00, a * p01
+    a10, a11 = p10 - k1 * p00, p11 - k1 * p01
+    P[0, 0] = a00 * a + k0 * r_m2 * k0
+    P[0, 1] = a01 - a00 * k1 + k0 * r_m2 * k1
+    P[1, 0] = a10 * a + k1 * r_m2 * k0
+    P[1, 1] = a11 - a10 * k1 + k1 * r_m2 * k1
 
 
 class CylinderEstimator:
@@ -103,10 +144,10 @@ class CylinderEstimator:
         self._r0 = config.measurement_std_m**2
         self._kf.R = np.array([[self._r0]])
         self._since_accept_s = 0.0
-        self._kf.inv = _inv_1x1
         self._model_dt_s = config.dt_s
-        self._F = transition(config.dt_s)
-        self._Q = process_noise(config.dt_s, config.accel_psd_m2_s3)
+        self._kf.F = transition(config.dt_s)
+        self._kf.Q = process_noise(config.dt_s, config.accel_psd_m2_s3)
+        self._q = _entries(self._kf.Q)
         self._initialised = False
         self._rejections = 0
         self._recent: deque[bool] = deque(maxlen=config.window_frames)
@@ -137,29 +178,32 @@ class CylinderEstimator:
         if self._fault or self._since_accept_s > self.config.timeout_s:
             self._kf.x[1, 0] = 0.0
             return
+        kf = self._kf
         if dt_s != self._model_dt_s:
             self._model_dt_s = dt_s
-            self._F = transition(dt_s)
-            self._Q = process_noise(dt_s, self.config.accel_psd_m2_s3)
-        self._kf.predict(F=self._F, Q=self._Q)
+            kf.F = transition(dt_s)
+            kf.Q = process_noise(dt_s, self.config.accel_psd_m2_s3)
+            self._q = _entries(kf.Q)
+        predict_2state(kf.x, kf.P, dt_s, self._q)
 
     def update(self, rod_m: float | np.ndarray, now_s: float) -> UpdateResult:
         """Gate a measurement on its NIS; only an accepted one touches the state."""
-        z = column_z(rod_m)
+        z_m = rod_m if isinstance(rod_m, float) else float(column_z(rod_m)[0, 0])
         if not self._initialised:
-            if math.isfinite(z[0, 0]) and math.isfinite(now_s):
-                self.reset(z[0, 0], now_s)
+            if math.isfinite(z_m) and math.isfinite(now_s):
+                self.reset(z_m, now_s)
                 return UpdateResult(True, 0.0)
             return self._reject(math.inf)
         x, P = self._kf.x, self._kf.P
-        y = z[0, 0] - x[0, 0]
-        r = self._r0 + (x[1, 0] * self.config.timing_jitter_s) ** 2
-        s = P[0, 0] + r
-        nis = y * y / s
+        (x0,), (x1,) = x.tolist()
+        y = z_m - x0
+        jitter_m = x1 * self.config.timing_jitter_s
+        r = self._r0 + jitter_m * jitter_m
+        nis = y * y / (P[0, 0] + r)
         if self._fault or not math.isfinite(nis) or nis > self.config.nis_gate:
             return self._reject(nis if math.isfinite(nis) else math.inf)
         self._kf.R[0, 0] = r
-        self._kf.update(z)
+        update_2state(x, P, z_m, r)
         self._rejections = 0
         self._recent.append(False)
         self._since_accept_s = 0.0

@@ -7,11 +7,17 @@ import math
 import numpy as np
 import pytest
 
+from filterpy.kalman import KalmanFilter
+
 from gateway.estimator import (
     CHI2_1DOF_Q9999,
     CylinderEstimator,
     EstimatorConfig,
     column_z,
+    predict_2state,
+    process_noise,
+    transition,
+    update_2state,
 )
 
 DT_S = 0.010
@@ -221,3 +227,60 @@ def test_predict_rejects_negative_or_nan_dt():
     for bad in (-0.01, math.nan, math.inf):
         with pytest.raises(ValueError):
             est.predict(bad)
+
+
+def _close(a: np.ndarray, b: np.ndarray) -> None:
+    """Equal to 1e-12 relative to the matrix's own scale (one rounding of a few products)."""
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * float(np.max(np.abs(b))))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_closed_form_predict_update_match_filterpy(seed):
+    """The scalar predict/update equal filterpy's own KalmanFilter.predict/update over random steps."""
+    rng = np.random.default_rng(seed)
+    ref = KalmanFilter(dim_x=2, dim_z=1)
+    ref.H = np.array([[1.0, 0.0]])
+    ref.x = np.array([[rng.uniform(0.0, 1.4)], [rng.uniform(-0.5, 0.5)]])
+    ref.P = np.diag([rng.uniform(1e-9, 1e-6), rng.uniform(1e-3, 0.3)])
+    x, P = ref.x.copy(), ref.P.copy()
+    for _ in range(400):
+        dt = float(rng.choice([0.010, rng.uniform(1e-4, 0.05)]))
+        F, Q = transition(dt), process_noise(dt, float(rng.uniform(0.01, 2.0)))
+        ref.predict(F=F, Q=Q)
+        (q00, q01), (q10, q11) = Q.tolist()
+        predict_2state(x, P, dt, (q00, q01, q10, q11))
+        _close(x, ref.x)
+        _close(P, ref.P)
+        if rng.random() < 0.9:
+            r = float(rng.uniform(1e-10, 1e-6))
+            z = float(ref.x[0, 0] + rng.normal(0.0, 3.0 * math.sqrt(ref.P[0, 0] + r)))
+            ref.update(column_z(z), R=np.array([[r]]))
+            update_2state(x, P, z, r)
+            _close(x, ref.x)
+            _close(P, ref.P)
+
+
+def test_estimator_state_matches_a_plain_filterpy_filter():
+    """CylinderEstimator's _kf x, P, R, F and Q equal a filterpy filter run with the same matrices."""
+    cfg = EstimatorConfig()
+    est = CylinderEstimator(cfg)
+    z = ramp_measurements(0.3, 300, 7)
+    est.reset(float(z[0]), 0.0)
+    ref = KalmanFilter(dim_x=2, dim_z=1)
+    ref.H = np.array([[1.0, 0.0]])
+    ref.x, ref.P = est._kf.x.copy(), est._kf.P.copy()
+    rng = np.random.default_rng(3)
+    t = 0.0
+    for k in range(1, z.size):
+        dt = DT_S if k % 7 else float(rng.uniform(0.005, 0.015))
+        t += dt
+        est.predict(dt)
+        ref.predict(F=transition(dt), Q=process_noise(dt, cfg.accel_psd_m2_s3))
+        np.testing.assert_array_equal(est._kf.F, transition(dt))
+        np.testing.assert_array_equal(est._kf.Q, process_noise(dt, cfg.accel_psd_m2_s3))
+        r = cfg.measurement_std_m**2 + (ref.x[1, 0] * cfg.timing_jitter_s) ** 2
+        assert est.update(float(z[k]), t).accepted
+        ref.update(column_z(float(z[k])), R=np.array([[r]]))
+        assert est._kf.R[0, 0] == pytest.approx(r, rel=1e-12)
+        _close(est._kf.x, ref.x)
+        _close(est._kf.P, ref.P)

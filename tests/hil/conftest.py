@@ -94,8 +94,6 @@ def figures(request, capsys):
     from helpers import record_figures
 
     def _record(values: dict, key: str | None = None) -> None:
-        if "bench" in request.fixturenames and "guest_load" not in values:
-            values = {**values, "guest_load": request.getfixturevalue("bench").load()}
         with capsys.disabled():
             record_figures(key or request.node.name, values)
 

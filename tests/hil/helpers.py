@@ -59,30 +59,6 @@ def realtime(priority: int) -> list[str]:
     return [*_RT, "-f", str(priority)] if _RT else []
 
 
-CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-
-
-def cpu_ticks() -> tuple[int, int]:
-    """(busy, total) clock ticks of the whole (guest) system from /proc/stat: how much of the one vCPU is used."""
-    try:
-        with open("/proc/stat") as f:
-            fields = [int(v) for v in f.readline().split()[1:]]
-    except (OSError, ValueError):
-        return 0, 0
-    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
-    return sum(fields) - idle, sum(fields)
-
-
-def process_cpu_s(pid: int) -> float | None:
-    """User + system CPU seconds of a live process (/proc/PID/stat), None once it is gone."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            rest = f.read().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return (int(rest[11]) + int(rest[12])) / CLOCK_TICKS
-
-
 class Proc:
     """One child process, its stdout/stderr in files; always stopped by Bench teardown."""
 
@@ -97,14 +73,6 @@ class Proc:
         self.started = time.time()
         self.popen = subprocess.Popen(self.argv, stdin=stdin, stdout=self._out, stderr=self._err, cwd=REPO,
                                       env={**os.environ, **(env or {})})
-        self.cpu_s: float | None = None
-        """CPU seconds used, as last sampled (sample_cpu: before every signal the bench sends)."""
-
-    def sample_cpu(self) -> None:
-        """Remember the process's CPU time while it still exists (it is gone from /proc after it is reaped)."""
-        cpu = process_cpu_s(self.popen.pid) if self.popen.poll() is None else None
-        if cpu is not None:
-            self.cpu_s = cpu
 
     @property
     def pid(self) -> int:
@@ -123,13 +91,11 @@ class Proc:
 
     def signal(self, sig: int) -> None:
         if self.alive():
-            self.sample_cpu()
             self.popen.send_signal(sig)
 
     def stop(self, timeout: float = 10.0) -> int | None:
         """SIGTERM, then SIGKILL if it does not end within timeout; close the files."""
         if self.alive():
-            self.sample_cpu()
             try:
                 self.popen.send_signal(signal.SIGCONT)
                 self.popen.terminate()
@@ -141,7 +107,6 @@ class Proc:
 
     def kill(self) -> None:
         if self.alive():
-            self.sample_cpu()
             self.popen.kill()
         try:
             self.popen.wait(timeout=10)
@@ -180,21 +145,6 @@ class Bench:
         self.channel = channel
         self.procs: list[Proc] = []
         self.monitor: Monitor | None = None
-        self._t0 = time.monotonic()
-        self._ticks0 = cpu_ticks()
-
-    def load(self) -> dict:
-        """How busy the (guest) CPU was since the bench started, and each process's share of it: the headroom
-        a timing figure was measured with (UML counts in 10 ms ticks: good for averages over seconds)."""
-        for p in self.procs:
-            p.sample_cpu()
-        wall = time.monotonic() - self._t0
-        busy, total = cpu_ticks()
-        d_busy, d_total = busy - self._ticks0[0], total - self._ticks0[1]
-        shares = {p.name: round(100.0 * p.cpu_s / wall, 1) for p in self.procs if p.cpu_s is not None and wall > 0}
-        return {"window_s": round(wall, 1),
-                "cpu_busy_pct": round(100.0 * d_busy / d_total, 1) if d_total > 0 else None,
-                "process_cpu_pct": shares}
 
     def start(self, name: str, argv: Sequence[str], **kw) -> Proc:
         p = Proc(name, argv, self.workdir, **kw)
@@ -530,7 +480,6 @@ def finish(bench: Bench, *procs: Proc, timeout_s: float = 20.0) -> None:
     """SIGTERM in order and wait for each (so the sim writes its summary and trace, candump flushes)."""
     for p in procs:
         if p.alive():
-            p.sample_cpu()
             p.popen.terminate()
             p.wait(timeout_s)
         p._close()

@@ -52,7 +52,7 @@ def approach(vcan_channel, tmp_path_factory):
             "bench": bench, "workdir": workdir, "wall_s": timer.elapsed(),
             "summary": sim_summary(sim), "trace": dict(np.load(workdir / "sim.npz")),
             "loop": gateway_loop_figures(gw), "dump": read_candump(dump.out_path), "tx": tx, "rx": rx,
-            "dump_path": dump.out_path, "guest_load": bench.load(),
+            "dump_path": dump.out_path,
         }
     finally:
         bench.close()
@@ -75,7 +75,6 @@ def test_approach_reaches_max_reach_on_time(approach, figures):
         "session_wall_s": approach["wall_s"], "gateway_loop": approach["loop"],
         "sim_late_steps": summary["late_steps"], "sim_missed_sensor_ticks": summary["stats"]["missed_sensor_ticks"],
         "sim_valve_timeouts": summary["valve_timeouts"], "final_gateway_state": summary["gateway_state"],
-        "guest_load": approach["guest_load"],
     }
     diag = f"{json.dumps(result)}\n{approach['bench'].describe()}"
     assert start is not None, f"the operator never pushed forward\n{diag}"
