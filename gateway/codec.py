@@ -147,6 +147,9 @@ COUNTER_SIGNALS: tuple[str, ...] = (
 )
 """GatewayCounters signal names indexed by RejectReason."""
 
+BUTTON_SIGNALS: tuple[str, ...] = tuple(f"Button{n}" for n in range(1, 13))
+"""BJM1 button signal names in J1939 button order."""
+
 SENSOR_MESSAGES: tuple[str, ...] = ("CylBoomPosition", "CylArmPosition", "CylStandPosition")
 """DBC message names indexed by Cylinder."""
 VALVE_MESSAGES: tuple[str, ...] = ("ValveBoomSetpoint", "ValveArmSetpoint", "ValveStandSetpoint")
@@ -291,12 +294,63 @@ class _Kind(enum.Enum):
 
 
 @dataclass(frozen=True, slots=True)
+class RawLayout:
+    """A DBC message's integer signals as bit fields of the payload read as one little-endian integer.
+
+    Built from the cantools message at load (the DBC stays the one definition); packing a frame is then a
+    few shifts instead of cantools' per-frame encode/decode, with the same raw values and the
+    same padding (unused bits set from the message's unused-bit pattern, as cantools' ``padding=True``).
+    """
+
+    fields: tuple[tuple[str, int, int, int], ...]
+    """(signal name, shift, mask, sign bit or 0 when unsigned) per signal, in the DBC's order."""
+    fill: int
+    """The unused bits, already set to the message's unused-bit pattern."""
+    length: int
+
+    @classmethod
+    def of(cls, message: Message) -> RawLayout:
+        """The layout of a message with little-endian integer signals only; ValueError for anything else."""
+        fields = []
+        used = 0
+        for sig in message.signals:
+            if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
+                raise ValueError(f"{message.name}.{sig.name}: only little-endian, integer, non-multiplexed "
+                                 f"signals have a RawLayout")
+            mask = (1 << sig.length) - 1
+            fields.append((sig.name, sig.start, mask, 1 << (sig.length - 1) if sig.is_signed else 0))
+            used |= mask << sig.start
+        pattern = int.from_bytes(bytes([message.unused_bit_pattern]) * message.length, "little")
+        return cls(tuple(fields), pattern & ~used & ((1 << 8 * message.length) - 1), message.length)
+
+    def decode(self, payload: bytes) -> dict[str, int]:
+        """Raw signal values of a payload of the message's length (cantools ``decode(scaling=False)``)."""
+        bits = int.from_bytes(payload, "little")
+        raw = {}
+        for name, shift, mask, sign in self.fields:
+            value = (bits >> shift) & mask
+            raw[name] = value - (sign << 1) if value & sign else value
+        return raw
+
+    def encode(self, raw: Mapping[str, int]) -> bytes:
+        """Payload of raw signal values, each masked to its width (cantools ``encode(scaling=False,
+        padding=True, strict=False)``); KeyError for a missing signal."""
+        bits = self.fill
+        for name, shift, mask, _ in self.fields:
+            bits |= (raw[name] & mask) << shift
+        return bits.to_bytes(self.length, "little")
+
+
+@dataclass(frozen=True, slots=True)
 class _Entry:
     message: Message
     kind: _Kind
     index: int
     sa: int
     crc_seed: int
+    layout: RawLayout
+    arbitration_id: int
+    """At the configured source address."""
     raw_limits: tuple[tuple[str, int, int], ...] = field(default_factory=tuple)
 
 
@@ -352,12 +406,16 @@ class GatewayDatabase:
             pgn = parse_id(message.frame_id).pgn
             entry = _Entry(
                 message=message, kind=kind, index=index, sa=sa,
-                crc_seed=_crc8_update(0xFF, pgn_bytes(pgn)), raw_limits=_raw_limits(message),
+                crc_seed=_crc8_update(0xFF, pgn_bytes(pgn)), layout=RawLayout.of(message),
+                arbitration_id=(message.frame_id & PGN_MASK_ID) | sa, raw_limits=_raw_limits(message),
             )
             self._by_key[message.frame_id & PGN_MASK_ID] = entry
             self._by_name[message.name] = entry
-        self.ids: dict[str, int] = {name: self._id(e) for name, e in self._by_name.items()}
+        self.ids: dict[str, int] = {name: e.arbitration_id for name, e in self._by_name.items()}
         """Arbitration id of every DBC message at the configured source addresses, by message name."""
+        self._rod_scale_mm: tuple[float, ...] = tuple(
+            self._by_name[name].message.get_signal_by_name("RodExtension").scale for name in SENSOR_MESSAGES)
+        """RodExtension scale (mm per bit) by Cylinder."""
 
     def _role(self, name: str) -> tuple[_Kind, int, int]:
         if name == "BJM1":
@@ -368,10 +426,6 @@ class GatewayDatabase:
         if name in VALVE_MESSAGES:
             return _Kind.VALVE, VALVE_MESSAGES.index(name), self.gateway_sa
         return _Kind.OTHER, 0, self.gateway_sa
-
-    @staticmethod
-    def _id(entry: _Entry) -> int:
-        return (entry.message.frame_id & PGN_MASK_ID) | entry.sa
 
     # ---- decode -------------------------------------------------------------------------------------------
 
@@ -395,12 +449,11 @@ class GatewayDatabase:
             expected = _crc8_update(entry.crc_seed, payload[:7]) ^ 0xFF
             if payload[7] != expected:
                 return Rejected(RejectReason.BAD_CHECKSUM, name, f"crc {payload[7]:#04x}, expected {expected:#04x}")
-            raw = entry.message.decode(payload, decode_choices=False, scaling=False)
+            raw = entry.layout.decode(payload)
             if entry.kind is _Kind.SENSOR:
                 return self._decode_sensor(entry, raw)
             return self._decode_valve(entry, raw)
-        raw = entry.message.decode(payload, decode_choices=False, scaling=False)
-        bad = self._out_of_range(entry, raw)
+        bad = self._out_of_range(entry, entry.layout.decode(payload))
         if bad is not None:
             return bad
         return OtherFrame(name, dict(entry.message.decode(payload, decode_choices=False)))
@@ -437,7 +490,7 @@ class GatewayDatabase:
         return (value if pos else -value), None, ""
 
     def _decode_joystick(self, entry: _Entry, payload: bytes) -> JoystickFrame:
-        raw = entry.message.decode(payload, decode_choices=False, scaling=False)
+        raw = entry.layout.decode(payload)
         x_raw, y_raw = int(raw["XPosition"]), int(raw["YPosition"])
         x, x_reason, x_detail = self._axis(
             "X", raw["XNeutralStatus"], raw["XLeftNegativeStatus"], raw["XRightPositiveStatus"], x_raw)
@@ -446,7 +499,7 @@ class GatewayDatabase:
         reason = x_reason if x_reason is not None else y_reason
         valid = reason is None
         detail = "; ".join(d for d in (x_detail, y_detail) if d)
-        buttons = tuple(int(raw[f"Button{n}"]) for n in range(1, 13))
+        buttons = tuple(raw[name] for name in BUTTON_SIGNALS)
         return JoystickFrame(
             x=x if valid else 0.0, y=y if valid else 0.0, x_raw=x_raw, y_raw=y_raw, valid=valid, reason=reason,
             detail=detail, neutral=valid and x_raw == 0 and y_raw == 0, buttons=buttons,
@@ -464,7 +517,7 @@ class GatewayDatabase:
         bad = self._out_of_range(entry, raw)
         if bad is not None:
             return bad
-        rod_m = entry.message.get_signal_by_name("RodExtension").scale * rod_raw * 1e-3
+        rod_m = self._rod_scale_mm[entry.index] * rod_raw * 1e-3
         return SensorFrame(Cylinder(entry.index), rod_m, SensorStatus(status), int(raw["Counter"]))
 
     def _decode_valve(self, entry: _Entry, raw: Mapping[str, int | float]) -> ValveFrame | Rejected:
@@ -479,15 +532,15 @@ class GatewayDatabase:
 
     # ---- encode -------------------------------------------------------------------------------------------
 
-    def _encode(self, entry: _Entry, raw: dict[str, int]) -> Frame:
-        data = entry.message.encode(raw, scaling=False, padding=True, strict=False)
-        return Frame(self._id(entry), bytes(data))
+    @staticmethod
+    def _encode(entry: _Entry, raw: dict[str, int]) -> Frame:
+        return Frame(entry.arbitration_id, entry.layout.encode(raw))
 
-    def _encode_sealed(self, entry: _Entry, raw: dict[str, int]) -> Frame:
+    @staticmethod
+    def _encode_sealed(entry: _Entry, raw: dict[str, int]) -> Frame:
         raw["Crc"] = 0
-        data = bytearray(entry.message.encode(raw, scaling=False, padding=True, strict=False))
-        data[7] = _crc8_update(entry.crc_seed, data[:7]) ^ 0xFF
-        return Frame(self._id(entry), bytes(data))
+        head = entry.layout.encode(raw)[:7]
+        return Frame(entry.arbitration_id, head + bytes((_crc8_update(entry.crc_seed, head) ^ 0xFF,)))
 
     def encode_valve(
         self, section: int, spool_permille: float, state: ValveState, failsafe: bool, counter: int,

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import random
 import statistics
 import timeit
 
@@ -24,6 +26,7 @@ from gateway.codec import (
     Lamps,
     OtherFrame,
     Recommendation,
+    RawLayout,
     Rejected,
     RejectReason,
     SensorFrame,
@@ -410,6 +413,139 @@ def test_joystick_round_trip_property(x, y):
     got = DB.decode(*DB.encode_joystick(x, y))
     assert got.valid
     assert got.x == pytest.approx(x, abs=0.0005) and got.y == pytest.approx(y, abs=0.0005)
+
+
+# ---- RawLayout (the per-frame fast path) against cantools --------------------------------------------------
+
+class CantoolsLayout:
+    """RawLayout's interface done by cantools per frame: the reference the fast path must equal."""
+
+    def __init__(self, message) -> None:
+        self.message = message
+
+    def decode(self, payload: bytes) -> dict[str, int]:
+        return dict(self.message.decode(payload, decode_choices=False, scaling=False))
+
+    def encode(self, raw) -> bytes:
+        return bytes(self.message.encode(raw, scaling=False, padding=True, strict=False))
+
+
+def cantools_database() -> GatewayDatabase:
+    """A GatewayDatabase whose every message is packed and unpacked by cantools instead of its RawLayout."""
+    ref = GatewayDatabase()
+    ref._by_name = {name: dataclasses.replace(e, layout=CantoolsLayout(e.message)) for name, e in ref._by_name.items()}
+    ref._by_key = {key: ref._by_name[e.message.name] for key, e in ref._by_key.items()}
+    return ref
+
+
+REF = cantools_database()
+
+
+def _raw_value(rng: random.Random, sig) -> int:
+    """A raw value anywhere in the signal's bits, biased to its DBC limits, their neighbours and the ends."""
+    lo, hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+    picks = [lo, hi, rng.randint(lo, hi)]
+    for limit in (sig.minimum, sig.maximum):
+        if limit is not None:
+            r = round((limit - sig.offset) / sig.scale)
+            picks += [r - 1, r, r + 1, r]
+    if sig.name in ("XPosition", "YPosition"):
+        picks += [0, 1000, 1001, 1022, 1023]
+    return max(lo, min(hi, rng.choice(picks)))
+
+
+@pytest.mark.parametrize("message", DB.db.messages, ids=lambda m: m.name)
+def test_raw_layout_equals_cantools_encode_and_decode(message):
+    layout, rng = RawLayout.of(message), random.Random(message.frame_id)
+    for _ in range(2000):
+        raw = {sig.name: _raw_value(rng, sig) for sig in message.signals}
+        data = layout.encode(raw)
+        assert data == bytes(message.encode(raw, scaling=False, padding=True, strict=False))
+        assert layout.decode(data) == message.decode(data, decode_choices=False, scaling=False)
+        payload = rng.randbytes(message.length)
+        assert layout.decode(payload) == message.decode(payload, decode_choices=False, scaling=False)
+
+
+def test_raw_layout_refuses_what_it_cannot_pack():
+    import cantools
+
+    big = cantools.database.can.Message(0x1, "Big", 8, [cantools.database.can.Signal("S", 7, 8, "big_endian")])
+    with pytest.raises(ValueError, match="Big.S"):
+        RawLayout.of(big)
+
+
+def _random_frame(rng: random.Random) -> tuple[int, bytes, bool]:
+    """A frame to a known id: mostly DBC-shaped raw values (right or wrong CRC), sometimes noise or bad ids."""
+    message = rng.choice(REF.db.messages)
+    arbitration_id = REF.ids[message.name]
+    roll = rng.random()
+    if roll < 0.02:
+        return rng.randrange(1 << 29), rng.randbytes(8), rng.random() < 0.5
+    if roll < 0.05:
+        arbitration_id = (arbitration_id & ~0xFF) | rng.randrange(256)
+    if roll < 0.1:
+        return arbitration_id, rng.randbytes(rng.choice((0, 7, 8, 9, 64))), True
+    raw = {sig.name: _raw_value(rng, sig) for sig in message.signals}
+    data = bytearray(message.encode(raw, scaling=False, padding=rng.random() < 0.8, strict=False))
+    if "Crc" in raw and rng.random() < 0.8:
+        data[7] = frame_crc(j1939.parse_id(message.frame_id).pgn, bytes(data))
+    return arbitration_id, bytes(data), True
+
+
+def test_decode_equals_the_cantools_decode_for_every_outcome():
+    """Every result, rejection reason and detail text of decode are those of the cantools-backed database."""
+    rng = random.Random(5)
+    outcomes = set()
+    for _ in range(30000):
+        frame = _random_frame(rng)
+        got, want = DB.decode(*frame), REF.decode(*frame)
+        assert got == want, frame
+        outcomes.add(want.reason if isinstance(want, Rejected) else type(want).__name__)
+        if isinstance(want, JoystickFrame) and want.reason is not None:
+            outcomes.add(("BJM1", want.reason))
+    decodable = set(RejectReason) - {RejectReason.BAD_COUNTER}
+    assert decodable <= outcomes, decodable - outcomes
+    assert {"JoystickFrame", "SensorFrame", "ValveFrame", "OtherFrame"} <= outcomes
+    assert {("BJM1", r) for r in (RejectReason.OUT_OF_RANGE, RejectReason.NOT_AVAILABLE,
+                                  RejectReason.INCONSISTENT)} <= outcomes
+
+
+def _same_outcome(call):
+    """call(db) on the fast and the cantools-backed database: equal frames, or the same ValueError text."""
+    results = []
+    for db in (DB, REF):
+        try:
+            results.append(call(db))
+        except ValueError as exc:
+            results.append(("ValueError", str(exc)))
+    assert results[0] == results[1]
+    return results[0]
+
+
+def test_encoders_equal_the_cantools_encoders():
+    """Every encoder gives cantools' bytes, CRC and counter included, and refuses exactly what it refused."""
+    rng = random.Random(11)
+    refused = 0
+    for _ in range(3000):
+        section, state, failsafe = rng.randint(0, 2), rng.choice(list(ValveState)), rng.random() < 0.2
+        spool = rng.choice([rng.uniform(-1000.4, 1000.4), rng.randint(-1001, 1001), 0, math.nan])
+        counter = rng.choice([rng.randint(0, 15), rng.randint(0, 15), -1, 16])
+        got = _same_outcome(lambda db: db.encode_valve(section, spool, state, failsafe, counter))
+        refused += got[0] == "ValueError"
+        rod, status = rng.choice([None, rng.uniform(-0.01, 1.51), 0.0, 1.5]), rng.choice(list(SensorStatus))
+        _same_outcome(lambda db: db.encode_sensor(section, rod, status, counter))
+        x, y = rng.uniform(-1.01, 1.01), rng.uniform(-1.01, 1.01)
+        buttons = [rng.randint(0, 3) for _ in range(12)]
+        x_override, y_override = rng.choice([None, 0, 1022, 1023]), rng.choice([None, 1000, 1023])
+        _same_outcome(lambda db: db.encode_joystick(x, y, buttons, x_override, y_override))
+        status_args = (rng.choice(list(GatewayState)), rng.choice(list(ActiveMode)), rng.choice(list(SpeedMode)),
+                       rng.uniform(-0.01, 1.01), rng.choice([None, rng.uniform(-32.1, 32.1)]),
+                       rng.choice([None, rng.uniform(-32.1, 32.1)]), rng.randint(0, 255),
+                       rng.choice(list(Recommendation)))
+        _same_outcome(lambda db: db.encode_status(*status_args))
+        counts = {r: rng.randint(0, 300) for r in RejectReason}
+        _same_outcome(lambda db: db.encode_counters(counts))
+    assert 0 < refused < 3000
 
 
 # ---- timing ------------------------------------------------------------------------------------------------
