@@ -70,6 +70,7 @@ from gateway.config import GatewayConfig, LoopConfig  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
 from gateway.kinematics import load_machine  # noqa: E402
 from gateway.kinematics.geometry import Machine  # noqa: E402
+from gateway import runtime  # noqa: E402
 from gateway.runtime import LoopStats, run_realtime  # noqa: E402
 from sim import machine as mach  # noqa: E402
 from sim.node import NodeConfig, SimNode  # noqa: E402
@@ -282,6 +283,9 @@ def replay(machine: Machine, inputs: list,
     """core.step back-to-back on recorded inputs: per-step wall (perf_counter) and CPU (thread_time) times,
     total wall and CPU time. The CPU figure excludes time the OS gave to other processes."""
     core = GatewayCore(replace(GatewayConfig(), loop=replace(LoopConfig(), cycle_s=cycle_s)), machine)
+    freeze = getattr(runtime, "freeze_heap", None)
+    if freeze is not None:  # what run_realtime does before its first cycle (absent in older trees)
+        freeze()
     times = np.empty(len(inputs))
     cpu_times = np.empty(len(inputs))
     pc, tt = time.perf_counter, time.thread_time
@@ -339,7 +343,7 @@ def mode_replay(args: argparse.Namespace) -> dict[str, Any]:
     import pickle
 
     with open(args.inputs, "rb") as f:
-        inputs = pickle.load(f)["inputs"]
+        inputs = pickle.load(f)["inputs"][:args.cycles]
     machine = load_machine()
     runs = []
     for r in range(args.repeats):
@@ -900,6 +904,8 @@ def parser() -> argparse.ArgumentParser:
                                       "tree (git archive REV gateway sim) for an A/B")
     s.add_argument("inputs")
     s.add_argument("--repeats", type=int, default=3)
+    s.add_argument("--cycles", type=int, default=None, help="replay only the first CYCLES inputs (e.g. under "
+                                                              "callgrind: the difference of two lengths is per cycle)")
     common(s)
     s = sub.add_parser("profile", help="pyinstrument over replayed ACTIVE cycles")
     s.add_argument("--cycles", type=int, default=20_000)

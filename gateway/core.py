@@ -159,7 +159,7 @@ class GatewayCore:
                 source = _SOURCE_OF_MESSAGE.get(d.message_name or "")
                 kind = _EVENT_OF_REJECT.get(d.reason)
                 if source is not None and kind is not None:
-                    events.append(safety.IntegrityEvent(source, kind))
+                    events.append(safety.integrity_event(source, kind))
                     if source in safety.CYLINDERS:
                         self.counter_checks[safety.CYLINDERS.index(source)].reset()
             elif isinstance(d, JoystickFrame):
@@ -168,12 +168,12 @@ class GatewayCore:
                 self._js_not_available |= self.joystick.not_available
                 if d.reason is RejectReason.OUT_OF_RANGE:
                     self.counters[RejectReason.OUT_OF_RANGE] += 1
-                    events.append(safety.IntegrityEvent(safety.Source.JOYSTICK, safety.EventKind.OUT_OF_RANGE))
+                    events.append(safety.integrity_event(safety.Source.JOYSTICK, safety.EventKind.OUT_OF_RANGE))
                 elif not d.valid:
                     self.counters[RejectReason.NOT_AVAILABLE if d.reason is RejectReason.NOT_AVAILABLE
                                   else RejectReason.INCONSISTENT] += 1
                 else:
-                    events.append(safety.IntegrityEvent(safety.Source.JOYSTICK, safety.EventKind.GOOD))
+                    events.append(safety.integrity_event(safety.Source.JOYSTICK, safety.EventKind.GOOD))
             elif isinstance(d, SensorFrame):
                 events.append(self._sensor(now_s, d))
             else:
@@ -196,17 +196,17 @@ class GatewayCore:
         if result in (CounterResult.REPEAT, CounterResult.JUMP):
             self.counters[RejectReason.BAD_COUNTER] += 1
             if result is CounterResult.REPEAT:
-                return safety.IntegrityEvent(source, safety.EventKind.BAD_COUNTER)
+                return safety.integrity_event(source, safety.EventKind.BAD_COUNTER)
         est = self.estimators[i]
         if not math.isfinite(d.rod_m):
-            return safety.IntegrityEvent(source, safety.EventKind.OUT_OF_RANGE)
+            return safety.integrity_event(source, safety.EventKind.OUT_OF_RANGE)
         self.last_sensor[i] = (d.rod_m, now_s)
         if not est.initialised:
             est.reset(d.rod_m, now_s)
         else:
             est.update(d.rod_m, now_s)
         kind = safety.EventKind.BAD_COUNTER if result is CounterResult.JUMP else safety.EventKind.GOOD
-        return safety.IntegrityEvent(source, kind)
+        return safety.integrity_event(source, kind)
 
     def _inputs(self, now_s: float, events: list[safety.IntegrityEvent], command_finite: bool,
                 compute_ok: bool) -> safety.CycleInputs:
@@ -261,16 +261,15 @@ class GatewayCore:
         stand = float(js.pressed(b.stand_extend)) - float(js.pressed(b.stand_retract))
         return co.Command(js.x, js.y, stand)
 
-    def _candidate(self, pose: co.Pose | None, dt_s: float) -> tuple[co.CoordinatorState, co.Output | None, bool]:
+    def _candidate(self, pose: co.Pose | None, command: co.Command,
+                   dt_s: float) -> tuple[co.CoordinatorState, co.Output | None, bool]:
         """The command the coordinator would send if motion were allowed; (state, output, compute_ok)."""
         if pose is None or not pose.valid or self.supervisor.state != safety.State.ACTIVE:
             return co.reset(self.co_state), None, pose is None or pose.valid
         try:
             if self.mode == ActiveMode.MANUAL:
-                return (*self.coordinator.manual(self.co_state, pose, self._command(), dt_s, self.config.diverter),
-                        True)
-            return (*self.coordinator.coordinated(self.co_state, pose, self._command(), dt_s,
-                                                  self.config.diverter), True)
+                return (*self.coordinator.manual(self.co_state, pose, command, dt_s, self.config.diverter), True)
+            return (*self.coordinator.coordinated(self.co_state, pose, command, dt_s, self.config.diverter), True)
         except (ArithmeticError, ValueError):
             return co.reset(self.co_state), None, False
 
@@ -284,8 +283,9 @@ class GatewayCore:
             est.predict(dt)
         events = self._receive(now_s, frames)
         pose = self._pose()
-        new_co, out, compute_ok = self._candidate(pose, dt)
-        finite = _all_finite(self._command(), pose, out)
+        command = self._command()
+        new_co, out, compute_ok = self._candidate(pose, command, dt)
+        finite = _all_finite(command, pose, out)
         inputs = self._inputs(now_s, events, finite, compute_ok)
         self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
         if decision.reset_estimators:

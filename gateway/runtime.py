@@ -11,6 +11,7 @@ interface, and with LP19_GATEWAY_BCM=0, every frame is sent by the loop as befor
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import socket
@@ -30,6 +31,17 @@ LOG_SUFFIXES = (".log", ".blf", ".asc", ".csv")
 MAX_FRAMES_PER_CYCLE = 500
 """A cycle reads at most this many frames (250 kbit/s carries ~20 per 10 ms); a flood beyond what any CAN bus
 carries then delays frames to the next cycle instead of stalling the cycle, and the timeouts act."""
+
+
+def freeze_heap() -> None:
+    """Collect once, then move every object alive after start-up out of the cyclic collector's generations.
+
+    A cycle's own garbage dies by reference counting. Without this, the collector's occasional full pass
+    walks the whole start-up heap (cantools, numpy, the machine) inside whichever cycle triggers it: a
+    likely source of core.step's tail.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def open_bus(bus: BusConfig, *, receive_own_messages: bool = False) -> can.BusABC:
@@ -303,6 +315,7 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
     use_bcm = bcm_wanted(bus) if bcm is None else bcm
     periodic = make_bcm(core, bus) if use_bcm else None
     systemd = SystemdNotifier()
+    freeze_heap()
     systemd.notify("READY=1")
     start = clock()
     deadline = start

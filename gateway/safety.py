@@ -139,6 +139,9 @@ _EVENT_FAULT_KIND = {
 }
 _COUNTED = (EventKind.BAD_CHECKSUM, EventKind.BAD_COUNTER)
 _IMMEDIATE = (EventKind.WRONG_LENGTH, EventKind.OUT_OF_RANGE, EventKind.NOT_AVAILABLE)
+_COUNTER_FAULT: dict[tuple[Source, EventKind], Fault] = {
+    (s, k): fault_for(_EVENT_FAULT_KIND[k], s) for s in Source for k in _COUNTED}
+"""The fault each up/down error counter raises."""
 
 
 class Recommendation(IntEnum):
@@ -210,6 +213,15 @@ class IntegrityEvent:
 
     source: Source
     kind: EventKind
+
+
+_EVENTS: dict[tuple[Source, EventKind], IntegrityEvent] = {
+    (s, k): IntegrityEvent(s, k) for s in Source for k in EventKind}
+
+
+def integrity_event(source: Source, kind: EventKind) -> IntegrityEvent:
+    """The verdict on one frame, shared: the event is immutable, so it is built once, not per received frame."""
+    return _EVENTS[(source, kind)]
 
 
 @dataclass(frozen=True)
@@ -312,7 +324,8 @@ def _integrity(state: SupervisorState, events: tuple[IntegrityEvent, ...], limit
         if ev.kind == EventKind.GOOD:
             for k in _COUNTED:
                 counts[(ev.source, k)] = max(0, counts[(ev.source, k)] - limits.integrity_count_down)
-            pending = {f for f in pending if f.source != ev.source}
+            if pending:
+                pending = {f for f in pending if f.source != ev.source}
         elif ev.kind in _COUNTED:
             key = (ev.source, ev.kind)
             counts[key] = min(limits.integrity_count_max, counts[key] + limits.integrity_count_up)
@@ -322,9 +335,9 @@ def _integrity(state: SupervisorState, events: tuple[IntegrityEvent, ...], limit
             pending.add(f)
             hits.add(f)
     present = set(hits | pending)
-    for (source, kind), n in counts.items():
-        f = fault_for(_EVENT_FAULT_KIND[kind], source)
-        if peak[(source, kind)] >= limits.integrity_fault_threshold or (f in state.active and n > 0):
+    for key, n in counts.items():
+        f = _COUNTER_FAULT[key]
+        if peak[key] >= limits.integrity_fault_threshold or (f in state.active and n > 0):
             present.add(f)
     return counts, frozenset(pending), present
 
