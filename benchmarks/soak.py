@@ -16,10 +16,13 @@ So two fault-free cycles with the same seed start from the same sim state: their
 bytes, counter and CRC included) must hash equal. Fault-free cycles use seeds 1000..1002 in turn; a seeded
 schedule gives about one cycle in three a fault (kind, target, time and duration drawn at random).
 
-Checked: RSS (/proc/self/statm) and tracemalloc (with --tracemalloc; it slows the run about 2x) every
---sample-min simulated minutes; missed cycles (a gateway step without its 3 valve frames, a sensor tick the
+Checked: RSS (/proc/self/statm) and tracemalloc (with --tracemalloc; about 6x slower with the default one frame,
+20x with --tracemalloc-frames 5) every --sample-min simulated minutes, and the top growth sites between the
+sample after the warm-up and the end; missed cycles (a gateway step without its 3 valve frames, a sensor tick the
 SimNode missed, a valve-controller setpoint timeout in the sim); faults injected / raised / recovered;
 identical-cycle hashes. SIGTERM/SIGINT stop the run early and still write the report (marked as partial).
+The driver's own bookkeeping is bounded: each cycle starts the operator with empty marks and phase history,
+and per-cycle results are kept as sums and counts (only the first DIFFS_KEPT differing cycles in full).
 """
 
 from __future__ import annotations
@@ -59,6 +62,10 @@ REFERENCE_SEEDS = (1000, 1001, 1002)
 FAULT_PROBABILITY = 1 / 3
 STUCK_S = 120.0
 """A cycle longer than this is counted stuck and the gateway is power-cycled (a fresh GatewayCore)."""
+WARM_SAMPLES = 6
+"""The growth baseline is this sample (1 if the run has at most 8 samples)."""
+DIFFS_KEPT = 30
+TOP_GROWTH = 5
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
 
@@ -84,7 +91,8 @@ def fault_menu() -> list[tuple[str, str, dict]]:
 
 
 class Soak:
-    def __init__(self, hours: float, seed: int, sample_min: float, use_tracemalloc: bool) -> None:
+    def __init__(self, hours: float, seed: int, sample_min: float, use_tracemalloc: bool,
+                 tracemalloc_frames: int = 1) -> None:
         self.machine = load_machine()
         self.config = GatewayConfig()
         self.core = GatewayCore(self.config, self.machine)
@@ -98,6 +106,9 @@ class Soak:
         self.rng = random.Random(seed)
         self.sample_every = max(1, round(sample_min * 60 / CYCLE_S))
         self.use_tracemalloc = use_tracemalloc
+        self.tracemalloc_frames = tracemalloc_frames
+        planned = self.total // self.sample_every + 2
+        self.warm_index = WARM_SAMPLES if planned > WARM_SAMPLES + 2 else min(1, planned - 1)
         self.stop = False
         # cycle bookkeeping
         self.phase = "first"          # first (initial approach), run, rest_creep, rest_align, rest_settle
@@ -120,12 +131,16 @@ class Soak:
         self.missed_valve_steps = 0
         self.max_setpoint_gap_s = 0.0
         self.samples: list[tuple[float, int, int]] = []
-        self.snapshots: list = []
-        self.cycle_lengths: list[float] = []
+        self.snap_warm: tracemalloc.Snapshot | None = None
+        self.snap_end: tracemalloc.Snapshot | None = None
+        self.cycle_time_s = 0.0
         self.cycle_frames: list[bytes] = []
         self.reference: dict[int, list[bytes]] = {}
+        self.compared = 0
+        self.identical = 0
+        self.differing = 0
         self.diffs: list[tuple[int, int, int, int, int]] = []
-        """Per compared cycle: (seed, cycle, steps, steps differing, max |spool difference| per mille)."""
+        """The first DIFFS_KEPT differing cycles: (seed, cycle, steps, steps differing, max |spool diff| ‰)."""
 
     def _diff(self, ref: list[bytes], cur: list[bytes]) -> None:
         differing, worst = 0, 0
@@ -137,7 +152,13 @@ class Soak:
                     sb = int.from_bytes(b[i:i + 2], "little", signed=True)
                     worst = max(worst, abs(sa - sb))
         differing += abs(len(ref) - len(cur))
-        self.diffs.append((self.cycle_seed or 0, self.cycle_no, len(cur), differing, worst))
+        self.compared += 1
+        if not differing:
+            self.identical += 1
+            return
+        self.differing += 1
+        if len(self.diffs) < DIFFS_KEPT:
+            self.diffs.append((self.cycle_seed or 0, self.cycle_no, len(cur), differing, worst))
 
     # -- the driver between cycles ------------------------------------------------------------------------
     def _creep(self) -> bool:
@@ -178,11 +199,11 @@ class Soak:
                                            else (self.cycle_fault,))
         self.node.injector_state = self.node.injector.start()
         os_ = self.node.operator_state
-        self.node.operator_state = _enter(replace(os_, marks=()), "neutral", t)
+        self.node.operator_state = _enter(replace(os_, marks=(), phase_times=()), "neutral", t)
 
     def _end_cycle(self, k: int) -> None:
         self.cycles_done += 1
-        self.cycle_lengths.append((k - self.cycle_start_k) * CYCLE_S)
+        self.cycle_time_s += (k - self.cycle_start_k) * CYCLE_S
         spec = self.cycle_fault
         if spec is not None:
             key = f"{spec.kind.value}:{spec.target}" + (f":{int(spec.params['raw'])}" if "raw" in spec.params else "")
@@ -208,7 +229,7 @@ class Soak:
     def run(self) -> None:
         node, config = self.node, self.config
         if self.use_tracemalloc:
-            tracemalloc.start(5)
+            tracemalloc.start(self.tracemalloc_frames)
         gc.collect()
         self.wall0 = time.monotonic()
         self.cpu0 = time.process_time()
@@ -276,16 +297,16 @@ class Soak:
         self._sample(k, final=True)
 
     def _sample(self, k: int, final: bool = False) -> None:
-        snap_bytes = 0
+        rss, snap_bytes = rss_bytes(), 0
         if self.use_tracemalloc:
             snap = tracemalloc.take_snapshot().filter_traces(
                 [tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, "<frozen importlib._bootstrap>")])
             snap_bytes = sum(s.size for s in snap.statistics("filename"))
-            if not self.snapshots or final:
-                self.snapshots.append(snap)
-            elif len(self.snapshots) == 1 and k >= self.sample_every * 6:
-                self.snapshots.append(snap)  # after the warm-up (6 samples): the baseline for growth
-        self.samples.append((k * CYCLE_S, rss_bytes(), snap_bytes))
+            if len(self.samples) == self.warm_index:
+                self.snap_warm = snap
+            if final:
+                self.snap_end = snap
+        self.samples.append((k * CYCLE_S, rss, snap_bytes))
         if k:
             h = k * CYCLE_S / 3600
             print(f"soak: {h:6.3f} h sim, wall {time.monotonic() - self.wall0:7.1f} s, cycles {k}, "
@@ -294,12 +315,30 @@ class Soak:
                   file=sys.stderr, flush=True)
 
 
+def per_hour(grown: int, hours: float) -> str:
+    """'+x MiB over h h (+y MiB/h)'."""
+    rate = f" ({grown / 2**20 / hours:+.3f} MiB/h)" if hours > 0 else ""
+    return f"{grown / 2**20:+.3f} MiB over {hours:.2f} h{rate}"
+
+
+def growth_sites(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, frames: int) -> list[str]:
+    """The TOP_GROWTH largest size deltas by line (by traceback, innermost frame first, when tracing frames > 1)."""
+    out = []
+    for st in after.compare_to(before, "lineno" if frames == 1 else "traceback")[:TOP_GROWTH]:
+        inner, *callers = reversed(st.traceback)
+        out.append(f"{st.size_diff / 1024:+9.1f} KiB {st.count_diff:+7d} blocks  now {st.size / 1024:8.1f} KiB  "
+                   f"{inner.filename}:{inner.lineno}")
+        out += [f"{'':30}from {f.filename}:{f.lineno}" for f in callers]
+    return out
+
+
 def report(s: Soak, hours: float, command: str) -> str:
     k = s.k_end
     sim_h = k * CYCLE_S / 3600
     partial = k < s.total
     rss = [r for _, r, _ in s.samples]
-    warm = s.samples[6 if len(s.samples) > 8 else min(1, len(s.samples) - 1)]  # first sample after warm-up
+    warm = s.samples[min(s.warm_index, len(s.samples) - 1)]  # first sample after warm-up
+    after_h = (s.samples[-1][0] - warm[0]) / 3600
     lines = ["# Soak run", "", "Generated by:", "", f"    {command}", "",
              "GatewayCore + SimNode in lock-step, directly (no python-can bus; the same Frame bytes a bus would "
              "carry), simulated clock, no sleeping. See the docstring of `benchmarks/soak.py` for the design "
@@ -311,11 +350,10 @@ def report(s: Soak, hours: float, command: str) -> str:
              f"| CPU time (this process) | {s.cpu:.0f} s, {s.cpu / max(k, 1) * 1e3:.3f} ms per cycle |",
              f"| extrapolated to 8 h (2.88 M cycles) | {s.cpu / max(k, 1) * 2.88e6 / 60:.0f} min of CPU; "
              f"{s.wall / max(k, 1) * 2.88e6 / 60:.0f} min wall at this run's share of the CPU |",
-             f"| approach-and-return cycles | {s.cycles_done} (mean {np.mean(s.cycle_lengths) if s.cycle_lengths else 0:.1f} s) |",
+             f"| approach-and-return cycles | {s.cycles_done} (mean {s.cycle_time_s / max(s.cycles_done, 1):.1f} s) |",
              f"| RSS start / after warm-up / end / max | {rss[0] / 2**20:.1f} / {warm[1] / 2**20:.1f} / "
              f"{rss[-1] / 2**20:.1f} / {max(rss) / 2**20:.1f} MiB |",
-             f"| RSS growth after warm-up | {(rss[-1] - warm[1]) / 2**20:+.2f} MiB over "
-             f"{(s.samples[-1][0] - warm[0]) / 3600:.2f} h |",
+             f"| RSS growth after warm-up | {per_hour(rss[-1] - warm[1], after_h)} |",
              f"| GatewayCore.rejected_log at the end | {len(s.core.rejected_log)} entries |",
              f"| missed cycles: gateway steps without 3 valve frames | {s.missed_valve_steps} |",
              f"| missed cycles: sensor ticks the SimNode missed | {s.node.stats.missed_sensor_ticks} |",
@@ -324,10 +362,12 @@ def report(s: Soak, hours: float, command: str) -> str:
              f"| faults injected / raised FAULT / recovered by neutral + enable / no effect | {s.faults_injected} / "
              f"{s.faults_raised} / {s.faults_recovered} / {s.faults_no_effect} |",
              f"| cycles stuck (> {STUCK_S:g} s, gateway power-cycled) | {s.stuck} |"]
-    if s.use_tracemalloc and len(s.snapshots) >= 2:
+    if s.use_tracemalloc:
         t_mem = [b for _, _, b in s.samples]
         lines.append(f"| tracemalloc traced start / after warm-up / end | {t_mem[0] / 2**20:.2f} / "
                      f"{warm[2] / 2**20:.2f} / {t_mem[-1] / 2**20:.2f} MiB |")
+        lines.append(f"| tracemalloc traced growth after warm-up | {per_hour(t_mem[-1] - warm[2], after_h)} "
+                     "(RSS here includes tracemalloc's own tables) |")
     lines += ["", "## Identical results for identical cycles", "",
               "Fault-free cycles started from the same sim state (re-homed, counters in phase, noise re-seeded); "
               "sha256 of every valve frame (full 8 bytes) of the cycle, per step:", "",
@@ -335,20 +375,17 @@ def report(s: Soak, hours: float, command: str) -> str:
     for seed, hs in sorted(s.hashes.items()):
         lines.append(f"| {seed} | {sum(hs.values())} | {len(hs)} | "
                      + ", ".join(f"`{h}` ({n})" for h, n in sorted(hs.items(), key=lambda x: -x[1])) + " |")
-    same = sum(1 for d in s.diffs if d[3] == 0)
-    lines += ["", f"Compared with the first cycle of the same seed: {len(s.diffs)} cycles, {same} identical.",
+    lines += ["", f"Compared with the first cycle of the same seed: {s.compared} cycles, {s.identical} identical.",
               "Where not identical: steps whose valve frames differ, and the largest SpoolCommand difference:", ""]
-    bad = [d for d in s.diffs if d[3]]
-    if bad:
+    if s.diffs:
         lines += ["| seed | cycle | steps | steps differing | max spool difference (‰) |", "|---:|---:|---:|---:|---:|"]
-        lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in bad[:30]]
-        if len(bad) > 30:
-            lines.append(f"| … | {len(bad) - 30} more | | | |")
-    if s.use_tracemalloc and len(s.snapshots) >= 2:
-        lines += ["", "## tracemalloc: top growth from after warm-up to the end (by line)", "", "```"]
-        for st in s.snapshots[-1].compare_to(s.snapshots[1], "lineno")[:10]:
-            lines.append(str(st))
-        lines.append("```")
+        lines += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in s.diffs]
+        if s.differing > len(s.diffs):
+            lines.append(f"| … | {s.differing - len(s.diffs)} more | | | |")
+    if s.snap_warm is not None and s.snap_end is not None:
+        lines += ["", f"## tracemalloc: top {TOP_GROWTH} growth sites from after warm-up ({warm[0] / 3600:.3f} h) "
+                  f"to the end ({s.samples[-1][0] / 3600:.3f} h), by size delta", ""]
+        lines += ["```"] + growth_sites(s.snap_warm, s.snap_end, s.tracemalloc_frames) + ["```"]
     lines += ["", "## Faults by kind (injected / raised FAULT / recovered)", "", "| fault | counts |", "|---|---|"]
     for key, (a, b, c) in sorted(s.by_kind.items()):
         lines.append(f"| `{key}` | {a} / {b} / {c} |")
@@ -366,10 +403,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=5)
     p.add_argument("--sample-min", type=float, default=10.0, help="sample memory every N simulated minutes")
     p.add_argument("--tracemalloc", action="store_true", help="also trace Python allocations (slower)")
+    p.add_argument("--tracemalloc-frames", type=int, default=1, help="frames per traceback (more: slower)")
     p.add_argument("--doc", default=str(ROOT / "docs" / "soak.md"))
     p.add_argument("--no-doc", action="store_true")
     args = p.parse_args(argv)
-    s = Soak(args.hours, args.seed, args.sample_min, args.tracemalloc)
+    s = Soak(args.hours, args.seed, args.sample_min, args.tracemalloc, args.tracemalloc_frames)
 
     def _stop(*_):
         s.stop = True
