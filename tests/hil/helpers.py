@@ -168,9 +168,15 @@ class Bench:
     def describe(self) -> str:
         return "\n".join(p.describe() for p in self.procs)
 
-    def close(self) -> None:
+    def stop_monitor(self) -> None:
+        """Close the live monitor once a test no longer waits on it: on the guest's one vCPU its python-can
+        reader (every gateway frame, ~330/s) takes CPU from the processes under test."""
         if self.monitor is not None:
             self.monitor.close()
+            self.monitor = None
+
+    def close(self) -> None:
+        self.stop_monitor()
         for p in reversed(self.procs):
             try:
                 p.stop(timeout=5.0)

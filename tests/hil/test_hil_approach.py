@@ -42,6 +42,7 @@ def approach(vcan_channel, tmp_path_factory):
     try:
         dump = bench.candump()
         gw, sim = start_pair(bench, "approach", sim_duration_s=60.0)
+        bench.stop_monitor()
         wait_stderr(sim, "op=done", SESSION_TIMEOUT_S, bench)
         finish(bench, sim, gw)
         finish(bench, dump)

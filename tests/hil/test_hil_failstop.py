@@ -51,6 +51,7 @@ def _session(bench, how: int):
     dump = bench.candump()
     gw, sim = start_pair(bench, "approach", sim_duration_s=60.0)
     bench.monitor.wait_for("the valves to move", moving, 25.0, bench)
+    bench.stop_monitor()
     time.sleep(MOTION_S)
     t_sig = time.time()
     os.kill(gw.pid, how)

@@ -1,16 +1,18 @@
 """The fault matrix on the vcan bench: `gateway run` and `python -m sim` as separate processes on SocketCAN.
 
-Not part of `make test` yet (marker hil_matrix): its start-up timing in the one-vCPU guest is not settled (the
-CGD is often not moving yet when the fault is injected). Run it by hand:
+Marker hil_matrix (also hil). Run it by hand with:
 
     deploy/hil/run-in-guest -- .venv/bin/python -m pytest -m hil_matrix tests/hil/test_hil_fault_matrix.py -q
     .venv/bin/python -m gateway.faultmatrix --merge-vcan out/fault_matrix_vcan.json
 
-Each case starts `gateway run --interface socketcan --channel vcan0`, then `python -m sim --scenario approach
---fault ...` with the fault at SIM_FAULT_AT_S of the sim's clock (the CGD is moving by then), and records every
-frame in this process (python-can socketcan, kernel timestamps, large receive buffer). The figures are measured
-from the frames with the same code as the virtual bus (gateway.faultmatrix.measure). The fault's first frame is
-taken on the sim's clock: the sim's first frame on the bus is its t = 0.
+Each case starts `gateway run --interface socketcan --channel vcan0`, waits for its first GatewayStatus (Python
+starts in 2-3 s in the guest; a sim started earlier has its operator push the stick before the gateway is up, and
+the gateway rightly waits for neutral), then `python -m sim --scenario approach --fault ...` with the fault at
+SIM_FAULT_AT_S of the sim's clock (the CGD is moving by then), and records every frame in this process
+(python-can socketcan, kernel timestamps, large receive buffer; the flood case records the flood with candump).
+The figures are measured from the frames with the same code as the virtual bus (gateway.faultmatrix.measure).
+The fault's first frame is taken on the sim's clock: the sim's first frame on the bus is its t = 0. The gateway
+and the sim run SCHED_FIFO 40 / 30 with LP19_HIL_RT=1, as in the other HIL tests.
 
 Not on vcan: the operator's recovery (python -m sim plays the ApproachOperator, which never acknowledges a
 fault), enable released and stick deflected at start-up (they need a scripted operator on the joystick).
@@ -36,6 +38,9 @@ import pytest
 
 from gateway import faultmatrix as fm
 from gateway.codec import GatewayDatabase, SensorFrame
+from helpers import (
+    GATEWAY_RT_PRIORITY, ID_STATUS, ID_VALVES, SIM_RT_PRIORITY, need, read_candump, realtime, spool,
+)
 
 pytestmark = [pytest.mark.hil, pytest.mark.hil_matrix]
 
@@ -45,6 +50,9 @@ SIM_FAULT_AT_S = 3.0
 WINDOW_S = 0.3
 SIM_DURATION_S = 5.0
 GATEWAY_SA = 0x2A
+SIM_SAS = (0x13, 0x30, 0x31, 0x32)
+"""Source addresses of the sim's joystick and three sensors."""
+GATEWAY_UP_S = 30.0
 DB = GatewayDatabase()
 VCAN_CASES = ("joystick_timeout", "joystick_1022", "joystick_1023", "sensor_timeout", "sensor_stuck", "sensor_jump",
               "sensor_noise", "checksum", "counter_repeat", "counter_skip", "out_of_range_sensor",
@@ -55,10 +63,12 @@ RESULTS: dict[str, dict] = {}
 class Recorder:
     """Every frame on the channel, in a thread, with its kernel timestamp."""
 
-    def __init__(self, channel: str) -> None:
+    def __init__(self, channel: str, source_addresses: tuple[int, ...] | None = None) -> None:
         import can
 
-        self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True)
+        filters = None if source_addresses is None else [
+            {"can_id": sa, "can_mask": 0xFF, "extended": True} for sa in source_addresses]
+        self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True, can_filters=filters)
         self.bus.socket.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 16 * 1024 * 1024)
         self.frames: list[tuple[float, int, bytes]] = []
         self._stop = False
@@ -71,6 +81,26 @@ class Recorder:
             if m is not None and m.is_extended_id and not m.is_error_frame:
                 self.frames.append((m.timestamp, m.arbitration_id, bytes(m.data)))
 
+    def wait_for_gateway(self, gw: subprocess.Popen, timeout_s: float = GATEWAY_UP_S) -> None:
+        """Until the gateway's first GatewayStatus is on the bus; fail with its stderr if it exits or is late."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(i == ID_STATUS for _, i, _ in self.frames[:400]):
+                return
+            if gw.poll() is not None:
+                raise AssertionError(f"gateway exited {gw.returncode} before its first status: {gw.stderr.read()}")
+            time.sleep(0.05)
+        raise AssertionError(f"no GatewayStatus from the gateway within {timeout_s:g} s")
+
+    def wait_for_motion(self, timeout_s: float = 20.0) -> None:
+        """Until a valve setpoint with a non-zero spool command is on the bus."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(i in ID_VALVES and spool(d) != 0 for _, i, d in self.frames[-60:]):
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"the valves did not move within {timeout_s:g} s")
+
     def close(self) -> list[tuple[float, int, bytes]]:
         self._stop = True
         self._thread.join(2.0)
@@ -79,12 +109,14 @@ class Recorder:
 
 
 def _gateway(channel: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "gateway", "run", "--interface", "socketcan", "--channel", channel,
-                             "--quiet", *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([*realtime(GATEWAY_RT_PRIORITY), sys.executable, "-m", "gateway", "run", "--interface",
+                             "socketcan", "--channel", channel, "--quiet", *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _sim(channel: str, faults: tuple[str, ...]) -> subprocess.Popen:
-    args = [sys.executable, "-m", "sim", "--interface", "socketcan", "--channel", channel, "--scenario", "approach",
+    args = [*realtime(SIM_RT_PRIORITY), sys.executable, "-m", "sim", "--interface", "socketcan", "--channel",
+            channel, "--scenario", "approach",
             "--duration", str(SIM_DURATION_S)]
     for f in faults:
         args += ["--fault", f]
@@ -144,7 +176,7 @@ def test_vcan_fault(vcan_channel, key):
     case = next(c for c in fm.cases() if c.key == key)
     rec_bus = Recorder(vcan_channel)
     gw = _gateway(vcan_channel)
-    time.sleep(1.0)
+    rec_bus.wait_for_gateway(gw)
     sim = _sim(vcan_channel, tuple(_shift(f) for f in case.sim_faults))
     try:
         sim.wait(timeout=SIM_DURATION_S + 20)
@@ -156,6 +188,7 @@ def test_vcan_fault(vcan_channel, key):
     rec = _recorded(frames, t0)
     rec.fault_t_s = SIM_FAULT_AT_S
     row = fm.measure(case, rec)
+    row.how = " + ".join(_shift(f) for f in case.sim_faults)
     row.recovery = ("not exercised on vcan (operator does not acknowledge); "
                     + ("stayed in FAULT (FailSafe set) to the end" if row.ready_s is None else
                        f"left FAULT at {row.ready_s:.2f} s"))
@@ -173,40 +206,37 @@ def test_vcan_fault(vcan_channel, key):
     assert row.neutral_ms <= bound + 2 * 10.0 + 10.0, f"{key}: {row.neutral_ms} ms (real-time jitter allowed: 30 ms)"
 
 
-def test_vcan_flood(vcan_channel):
-    import can
-
+def test_vcan_flood(vcan_channel, tmp_path):
     case = next(c for c in fm.cases() if c.key == "flood")
-    rec_bus = Recorder(vcan_channel)
+    # On the guest's one vCPU a Python reader of the flood would take the CPU from the processes under test: this
+    # process records the gateway's and the sim's frames (kernel filters), candump (C) the flood's.
+    rec_bus = Recorder(vcan_channel, source_addresses=(GATEWAY_SA, *SIM_SAS))
+    dump_path = tmp_path / "flood.log"
+    with open(dump_path, "wb") as out:
+        dump = subprocess.Popen([need("candump"), "-L", f"{vcan_channel},{fm.FLOOD_ID:08X}:1FFFFFFF"], stdout=out)
     gw = _gateway(vcan_channel)
-    time.sleep(1.0)
+    rec_bus.wait_for_gateway(gw)
     sim = _sim(vcan_channel, ())
-    flood = can.Bus(interface="socketcan", channel=vcan_channel, ignore_config=True)
-    sent = 0
+    per_s = fm.BUS_BITRATE / fm.frame_bits(8)
+    n = round(WINDOW_S * per_s)
     try:
-        time.sleep(SIM_FAULT_AT_S)
-        start = time.monotonic()
-        per_s = fm.BUS_BITRATE / fm.frame_bits(8)
-        while (el := time.monotonic() - start) < WINDOW_S:
-            while sent < el * per_s:
-                try:
-                    flood.send(can.Message(arbitration_id=fm.FLOOD_ID, data=bytes(8), is_extended_id=True), timeout=0.01)
-                    sent += 1
-                except can.CanError:
-                    break
-            time.sleep(0.0005)
+        rec_bus.wait_for_motion()
+        time.sleep(1.0)
+        # cangen (C) paces the flood at the 250 kbit/s full-load rate; a Python sender would starve the sim
+        subprocess.run([need("cangen"), vcan_channel, "-e", "-I", f"{fm.FLOOD_ID:08X}", "-L", "8", "-D",
+                        "0000000000000000", "-g", f"{1e3 / per_s:.3f}", "-n", str(n)], check=True, timeout=30,
+                       capture_output=True)
         sim.wait(timeout=SIM_DURATION_S + 20)
     finally:
-        flood.shutdown()
         _stop(sim)
         _stop(gw)
+        _stop(dump)
     frames = rec_bus.close()
     t0 = _sim_t0(frames)
     rec = _recorded(frames, t0)
-    for k, (t, i, d, s) in enumerate(rec.frames):
-        if i == fm.FLOOD_ID:
-            rec.frames[k] = (t, i, d, "x")
-    flood_t = [t for t, i, _, _ in rec.frames if i == fm.FLOOD_ID]
+    flood_t = [round(r.t - t0, 4) for r in read_candump(dump_path) if r.fid == fm.FLOOD_ID]
+    assert len(flood_t) == n, f"candump saw {len(flood_t)} of the {n} flood frames"
+    rec.frames = sorted(rec.frames + [(t, fm.FLOOD_ID, bytes(8), "x") for t in flood_t], key=lambda f: f[0])
     rec.fault_t_s = flood_t[0]
     t_end = flood_t[-1]
     cycles = fm.valve_cycles(rec)
@@ -218,7 +248,7 @@ def test_vcan_flood(vcan_channel):
                  [] if dm1 is None else dm1[1], [], "", case.detect, None, None)
     row.recovery = (f"no fault, no stop: {len(flood_t)} unknown frames on the bus; a valve frame set every cycle "
                     f"({len(window)} cycles, longest gap {max(gaps) * 1e3:.1f} ms)")
-    row.extra.update(flood_frames=len(flood_t), sent=sent, max_gap_s=max(gaps))
+    row.extra.update(flood_frames=len(flood_t), sent=n, max_gap_s=max(gaps))
     RESULTS["flood"] = _row_dict(row)
     assert dm1 is None, dm1
     assert max(gaps) < 0.05
@@ -228,7 +258,7 @@ def test_vcan_gateway_killed(vcan_channel):
     case = next(c for c in fm.cases() if c.key == "gateway_killed")
     rec_bus = Recorder(vcan_channel)
     gw = _gateway(vcan_channel)
-    time.sleep(1.0)
+    rec_bus.wait_for_gateway(gw)
     sim = _sim(vcan_channel, ())
     try:
         time.sleep(SIM_FAULT_AT_S)

@@ -92,6 +92,7 @@ def test_injected_frame_goes_neutral_within_one_cycle(case, bench, figures):
     bench.monitor.wait_for("the valves to move", moving, 25.0, bench)
     time.sleep(1.0)  # well into the motion
     live = [d for _, fid, d in bench.monitor.snapshot() if fid == ID_BOOM][-1]
+    bench.stop_monitor()
     data = _payload(case, live)
     t_cmd = time.time()
     frame = f"{case.fid:08X}#{data.hex().upper()}"

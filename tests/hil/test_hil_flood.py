@@ -36,6 +36,7 @@ def test_flood_of_unknown_ids(bench, figures):
     dump = bench.candump(filters=",0000002A:000000FF")
     gw, sim = start_pair(bench, "approach", sim_duration_s=60.0)
     bench.monitor.wait_for("the valves to move", moving, 25.0, bench)
+    bench.stop_monitor()
     time.sleep(1.0)
     t_before = time.time()
     time.sleep(FLOOD_S)
