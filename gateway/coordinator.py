@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from .kinematics import modes
-from .kinematics.cylinders import flow_l_min, joint_angles_from_lengths, lever_arms_m, rod_velocities_m_s
+from .kinematics.cylinders import cgd_velocity_from_rods, flow_l_min, joint_angles_from_lengths, rod_velocities_m_s
 from .kinematics.evaluate import Evaluation, evaluate_joints
 from .kinematics.geometry import Machine
 from .kinematics.rates import link_rates
@@ -305,12 +305,7 @@ class Coordinator:
         rods = tuple(0.0 if w == 0.0 else prev + max(-step, min(step, w - prev))
                      for prev, w in zip(state.rods_m_s, wanted))
         caps: dict[str, float] = {}
-        levers = lever_arms_m(self.machine, pose.theta1, pose.theta2, pose.cgd_rad)
-        w1 = rods[0] / float(levers[0])
-        w2 = w1 + rods[1] / float(levers[1])
-        l1, l2 = self.machine.boom_length_m, self.machine.arm_length_m
-        vx = -l1 * w1 * math.sin(pose.theta1) - l2 * w2 * math.sin(pose.theta2)
-        vy = l1 * w1 * math.cos(pose.theta1) + l2 * w2 * math.cos(pose.theta2)
+        vx, vy = cgd_velocity_from_rods(self.machine, pose.theta1, pose.theta2, rods, pose.cgd_rad)
         cap_x, _ = self.reach_cap(pose, vx, vy)
         factor = 1.0
         if abs(vx) > cap_x:

@@ -7,6 +7,7 @@
     modes      block 5  unfavourable modes, flagged sections, recommendations
     motion     motion laws along a straight CGD path (steady, trapezoid, S-curve)
     evaluate   blocks 2-5 in one call, for one pose or N samples
+    xp         the number namespaces the formulas use: math for one pose, numpy for N samples
 """
 
 from .evaluate import Evaluation, evaluate_joints, evaluate_path

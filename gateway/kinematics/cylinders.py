@@ -7,21 +7,25 @@ rod slides in a rotating barrel, the Coriolis/centripetal part of eq. 6. Differe
 L''' = (3 d'.d'' + d.d''' - 3 L' L'')/L.
 
 Per-cylinder results are tuples (boom, arm, stand) of scalars or arrays: written with plain arithmetic and
-numpy ufuncs, the same code evaluates one pose at scalar speed and N samples at array speed.
+the namespace `xp` (math for one pose, numpy for N samples, see xp.py), the same formulas evaluate one pose
+at scalar speed and N samples at array speed.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from .geometry import CHILD_LINK, PARENT_LINK, Machine
-from .rates import LinkRates
+from .rates import LinkRates, cgd_velocity
+from .xp import namespace
 
 M3_S_TO_L_MIN = 60_000.0
-TWO_PI = 2.0 * np.pi
+TWO_PI = 2.0 * math.pi
 
 Triple = tuple[Any, Any, Any]
 
@@ -46,14 +50,14 @@ class CylinderMotion:
         return np.stack(np.broadcast_arrays(*getattr(self, name)))
 
 
-def _link_poses(machine: Machine, theta1, theta2, cgd_rad) -> list[tuple]:
+def _link_poses(machine: Machine, theta1, theta2, cgd_rad, xp: SimpleNamespace) -> list[tuple]:
     """(origin x, origin y, cos, sin) of the links base, boom, arm, cgd."""
     l1, l2 = machine.boom_length_m, machine.arm_length_m
-    c1, s1 = np.cos(theta1), np.sin(theta1)
-    c2, s2 = np.cos(theta2), np.sin(theta2)
+    c1, s1 = xp.cos(theta1), xp.sin(theta1)
+    c2, s2 = xp.cos(theta2), xp.sin(theta2)
     bx, by = l1 * c1, l1 * s1
     return [(0.0, 0.0, 1.0, 0.0), (0.0, 0.0, c1, s1), (bx, by, c2, s2),
-            (bx + l2 * c2, by + l2 * s2, np.cos(cgd_rad), np.sin(cgd_rad))]
+            (bx + l2 * c2, by + l2 * s2, xp.cos(cgd_rad), xp.sin(cgd_rad))]
 
 
 def _link_rates(machine: Machine, poses: list[tuple], rates: LinkRates, point: tuple,
@@ -95,13 +99,15 @@ def _point_rates(rate: tuple | None, rx, ry) -> tuple:
 
 def cylinder_lengths(machine: Machine, theta1, theta2, cgd_rad=None) -> Triple:
     """Pin-to-pin lengths (boom, arm, stand) for absolute link angles (CGD at its attitude unless given)."""
-    poses = _link_poses(machine, theta1, theta2, machine.cgd_attitude_rad if cgd_rad is None else cgd_rad)
+    cgd = machine.cgd_attitude_rad if cgd_rad is None else cgd_rad
+    xp = namespace(theta1, theta2, cgd)
+    poses = _link_poses(machine, theta1, theta2, cgd, xp)
     out = []
     for i, cyl in enumerate(machine.cylinders):
         px, py, _, _ = _point(poses[PARENT_LINK[i]], cyl.base_local_m)
         qx, qy, _, _ = _point(poses[CHILD_LINK[i]], cyl.rod_local_m)
         dx, dy = qx - px, qy - py
-        out.append(np.sqrt(dx * dx + dy * dy))
+        out.append(xp.sqrt(dx * dx + dy * dy))
     return tuple(out)  # type: ignore[return-value]
 
 
@@ -112,7 +118,9 @@ def cylinder_motion(machine: Machine, theta1, theta2, rates: LinkRates, point: t
     `point` is the CGD motion (vx, vy, ax, ay, jx, jy); the CGD's own attitude is held (cgd_omega = 0) in the
     paper's translational motion, and may be given when the gateway corrects a measured attitude.
     """
-    poses = _link_poses(machine, theta1, theta2, machine.cgd_attitude_rad if cgd_rad is None else cgd_rad)
+    cgd = machine.cgd_attitude_rad if cgd_rad is None else cgd_rad
+    xp = namespace(theta1, theta2, cgd)
+    poses = _link_poses(machine, theta1, theta2, cgd, xp)
     lrates = _link_rates(machine, poses, rates, point, cgd_omega, cgd_eps)
     cols: list[list] = [[] for _ in range(10)]
     for i, cyl in enumerate(machine.cylinders):
@@ -124,7 +132,7 @@ def cylinder_motion(machine: Machine, theta1, theta2, rates: LinkRates, point: t
         vx, vy = qvx - pvx, qvy - pvy
         ax, ay = qax - pax, qay - pay
         jx, jy = qjx - pjx, qjy - pjy
-        length = np.sqrt(dx * dx + dy * dy)
+        length = xp.sqrt(dx * dx + dy * dy)
         inv = 1.0 / length
         vel = (dx * vx + dy * vy) * inv
         rot = (vx * vx + vy * vy - vel * vel) * inv
@@ -167,8 +175,10 @@ def joint_angles_from_lengths(machine: Machine, length_m: Triple) -> tuple[Any, 
 
     Each cylinder closes a triangle with its joint pivot, so its joint angle has a closed form; the branch
     is the one the machine's own approach range uses (Machine.branch). `valid` is False where a length
-    cannot close its triangle (the angle is then that of the nearest closing length).
+    cannot close its triangle (the angle is then that of the nearest closing length, clamped explicitly so
+    that arccos never sees a value outside [-1, 1]; a NaN length stays NaN and invalid).
     """
+    xp = namespace(*length_m)
     q = []
     valid = True
     for i in range(3):
@@ -176,8 +186,8 @@ def joint_angles_from_lengths(machine: Machine, length_m: Triple) -> tuple[Any, 
         cosv = (rp * rp + rc * rc - length_m[i] * length_m[i]) / (2.0 * rp * rc)
         ok = abs(cosv) <= 1.0
         valid = valid & ok
-        psi = np.arccos(np.minimum(np.maximum(cosv, -1.0), 1.0)) * machine.branch[i]
-        q.append((psi + ap - ac + np.pi) % TWO_PI - np.pi)
+        psi = xp.arccos(xp.clip(cosv, -1.0, 1.0)) * machine.branch[i]
+        q.append((psi + ap - ac + math.pi) % TWO_PI - math.pi)
     theta1 = q[0]
     theta2 = theta1 + q[1]
     return theta1, theta2, theta2 + q[2], valid
@@ -186,13 +196,14 @@ def joint_angles_from_lengths(machine: Machine, length_m: Triple) -> tuple[Any, 
 def lever_arms_m(machine: Machine, theta1, theta2, cgd_rad=None) -> Triple:
     """dL/dq per cylinder: the rod velocity per unit joint rate (m/rad); near 0 means a dead centre."""
     cgd = machine.cgd_attitude_rad if cgd_rad is None else cgd_rad
+    xp = namespace(theta1, theta2, cgd)
     q = (theta1, theta2 - theta1, cgd - theta2)
     out = []
     for i in range(3):
         rp, ap, rc, ac = machine.triangles[i]
         psi = q[i] + ac - ap
-        length = np.sqrt(rp * rp + rc * rc - 2.0 * rp * rc * np.cos(psi))
-        out.append(rp * rc * np.sin(psi) / length)
+        length = xp.sqrt(rp * rp + rc * rc - 2.0 * rp * rc * xp.cos(psi))
+        out.append(rp * rc * xp.sin(psi) / length)
     return tuple(out)  # type: ignore[return-value]
 
 
@@ -204,3 +215,16 @@ def rod_velocities_m_s(machine: Machine, theta1, theta2, omega1, omega2, cgd_rad
     """
     levers = lever_arms_m(machine, theta1, theta2, cgd_rad)
     return (levers[0] * omega1, levers[1] * (omega2 - omega1), levers[2] * (cgd_omega - omega2))
+
+
+def cgd_velocity_from_rods(machine: Machine, theta1, theta2, rod_velocity_m_s: tuple,
+                           cgd_rad=None) -> tuple[Any, Any]:
+    """CGD velocity (vx, vy) that the boom and arm rod velocities give at a pose: lever arms -> link rates -> eq. 1.
+
+    The inverse of rod_velocities_m_s for the two links (the stand only turns the CGD); a zero lever arm
+    (dead centre) divides by zero: ZeroDivisionError for floats, inf for arrays.
+    """
+    levers = lever_arms_m(machine, theta1, theta2, cgd_rad)
+    w1 = rod_velocity_m_s[0] / levers[0]
+    w2 = w1 + rod_velocity_m_s[1] / levers[1]
+    return cgd_velocity(machine, theta1, theta2, w1, w2)

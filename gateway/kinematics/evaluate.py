@@ -16,6 +16,7 @@ from .geometry import Machine
 from .inverse import Joints, condition_number, solve_position
 from .modes import ModeFlags, detect
 from .rates import LinkRates, link_rates
+from .xp import namespace
 
 
 @dataclass(frozen=True)
@@ -44,17 +45,18 @@ class Evaluation:
     @property
     def valid(self) -> Any:
         """Per sample: reachable and not singular (the rates are only meaningful there)."""
-        return self.joints.reachable & ~self.rates.singular
+        return np.logical_and(self.joints.reachable, np.logical_not(self.rates.singular))
 
 
 def evaluate_joints(machine: Machine, theta1, theta2, vx, vy, ax=0.0, ay=0.0, jx=0.0, jy=0.0, *,
                     cgd_rad=None, cgd_omega=0.0, pump_capacity_l_min: float | None = None,
                     measured_rod_velocity_m_s: tuple | None = None, reachable: Any = True) -> Evaluation:
     """Blocks 3-5 at given link angles (the gateway's measured pose) for a commanded CGD motion."""
+    xp = namespace(theta1, theta2)
     rates = link_rates(machine, theta1, theta2, vx, vy, ax, ay, jx, jy)
     l1, l2 = machine.boom_length_m, machine.arm_length_m
-    bx, by = l1 * np.cos(theta1), l1 * np.sin(theta1)
-    x, y = bx + l2 * np.cos(theta2), by + l2 * np.sin(theta2)
+    bx, by = l1 * xp.cos(theta1), l1 * xp.sin(theta1)
+    x, y = bx + l2 * xp.cos(theta2), by + l2 * xp.sin(theta2)
     motion = cyl.cylinder_motion(machine, theta1, theta2, rates, (vx, vy, ax, ay, jx, jy), cgd_rad, cgd_omega)
     extension = cyl.rod_extension_m(machine, motion.length_m)
     flow = cyl.flow_l_min(machine, motion.velocity_m_s)
@@ -80,7 +82,7 @@ def evaluate_path(machine: Machine, x, y, vx, vy, ax=0.0, ay=0.0, jx=0.0, jy=0.0
     ev = evaluate_joints(machine, joints.theta1, joints.theta2, vx, vy, ax, ay, jx, jy,
                          pump_capacity_l_min=pump_capacity_l_min,
                          measured_rod_velocity_m_s=measured_rod_velocity_m_s, reachable=joints.reachable)
-    if strict and ev.rates.singular.any():
+    if strict and np.any(ev.rates.singular):
         bad = int(np.flatnonzero(np.ravel(ev.rates.singular))[0])
         raise WorkspaceError(f"sample {bad}: the arm is stretched or folded (singular pose); "
                              "the link rates are undefined there")

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from .geometry import CYLINDER_NAMES, Machine
+from .xp import namespace
 
 
 class Mode(IntFlag):
@@ -144,8 +145,9 @@ def velocity_ratio_mismatch(required_m_s: tuple, measured_m_s: tuple, tolerance_
     """
     r0, r1, r2 = required_m_s
     m0, m1, m2 = measured_m_s
-    nr = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-    nm = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    xp = namespace(r0, r1, r2, m0, m1, m2)
+    nr = xp.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    nm = xp.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
     moving = (nr > min_speed_m_s) & (nm > min_speed_m_s)
     dot = r0 * m0 + r1 * m1 + r2 * m2
     return moving & (dot < math.cos(tolerance_rad) * nr * nm)

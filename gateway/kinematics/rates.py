@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import Machine
+from .xp import namespace
 
 
 @dataclass(frozen=True)
@@ -48,15 +49,16 @@ def link_rates(machine: Machine, theta1: np.ndarray, theta2: np.ndarray,
                jx: np.ndarray | float = 0.0, jy: np.ndarray | float = 0.0) -> LinkRates:
     """Link rates that give the CGD point A velocity (vx, vy), acceleration (ax, ay) and jerk (jx, jy).
 
-    At a singular pose (|sin q2| < SINGULAR_SIN) the rates are returned as 0 and flagged in `singular`.
+    At a singular pose (|sin q2| < SINGULAR_SIN) the rates are returned as 0 and flagged in `singular`: the
+    reciprocal (1 - singular) / (sq + singular) is 1/sq where regular and 0 there, never a division by zero.
     """
+    xp = namespace(theta1, theta2)
     l1, l2 = machine.boom_length_m, machine.arm_length_m
-    c1, s1 = np.cos(theta1), np.sin(theta1)
-    c2, s2 = np.cos(theta2), np.sin(theta2)
+    c1, s1 = xp.cos(theta1), xp.sin(theta1)
+    c2, s2 = xp.cos(theta2), xp.sin(theta2)
     sq = s2 * c1 - c2 * s1
     singular = abs(sq) < SINGULAR_SIN
-    regular = ~singular
-    inv = regular / (sq + singular)
+    inv = (1.0 - singular) / (sq + singular)
     k1 = inv / l1
     k2 = inv / l2
 
@@ -78,7 +80,17 @@ def link_rates(machine: Machine, theta1: np.ndarray, theta2: np.ndarray,
 def point_motion(machine: Machine, theta1: np.ndarray, theta2: np.ndarray,
                  rates: LinkRates) -> tuple[np.ndarray, ...]:
     """Velocity and acceleration of the elbow B: (vbx, vby, abx, aby); the CGD's are the motion law's."""
+    xp = namespace(theta1)
     l1 = machine.boom_length_m
-    c1, s1 = np.cos(theta1), np.sin(theta1)
+    c1, s1 = xp.cos(theta1), xp.sin(theta1)
     w, e = rates.omega1, rates.eps1
     return (-l1 * w * s1, l1 * w * c1, -l1 * (e * s1 + w * w * c1), l1 * (e * c1 - w * w * s1))
+
+
+def cgd_velocity(machine: Machine, theta1: np.ndarray | float, theta2: np.ndarray | float,
+                 omega1: np.ndarray | float, omega2: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 1 forward, V_A = L1 w1 n1 + L2 w2 n2: the CGD point's velocity (vx, vy) for given link rates."""
+    xp = namespace(theta1, theta2)
+    l1, l2 = machine.boom_length_m, machine.arm_length_m
+    return (-l1 * omega1 * xp.sin(theta1) - l2 * omega2 * xp.sin(theta2),
+            l1 * omega1 * xp.cos(theta1) + l2 * omega2 * xp.cos(theta2))
