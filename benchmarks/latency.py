@@ -65,13 +65,14 @@ if str(ROOT) not in sys.path:
 
 import can  # noqa: E402
 
-from gateway.codec import GatewayDatabase, GatewayState  # noqa: E402
+from gateway.codec import GatewayDatabase  # noqa: E402
 from gateway.config import GatewayConfig, LoopConfig  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
 from gateway.kinematics import load_machine  # noqa: E402
 from gateway.kinematics.geometry import Machine  # noqa: E402
 from gateway import runtime  # noqa: E402
 from gateway.runtime import LoopStats, run_realtime  # noqa: E402
+from gateway.safety import State  # noqa: E402
 from sim import machine as mach  # noqa: E402
 from sim.node import NodeConfig, SimNode  # noqa: E402
 from sim.operators import ButtonMap, GatewayView, JoystickCommand, OperatorState, _enter  # noqa: E402
@@ -140,7 +141,7 @@ class SweepOperator:
         x = pose.cgd_x_m
         extra = dict(s.extra)
         if s.phase == "neutral":
-            ready = gateway is None or gateway.state == GatewayState.READY
+            ready = gateway is None or gateway.state == State.READY
             if in_phase >= self.neutral_s and (ready or in_phase >= self.neutral_timeout_s):
                 s = _enter(s, "enable", t_s)
         elif s.phase == "enable":
@@ -151,7 +152,7 @@ class SweepOperator:
                 s = _enter(s, "back", t_s)
             elif s.phase == "back" and x <= self.lo_m:
                 s = _enter(s, "forward", t_s)
-            active = gateway is None or gateway.state == GatewayState.ACTIVE
+            active = gateway is None or gateway.state == State.ACTIVE
             if active:
                 extra["inactive_since"] = None
             elif extra["inactive_since"] is None:
@@ -264,7 +265,7 @@ def record_lockstep(machine: Machine, cycles: int, cycle_s: float = NOMINAL_CYCL
                 tx = core.step(t0, frames)
                 to_node = [(f.arbitration_id, f.data) for f in tx]
                 r = core.report
-                active += r.state == GatewayState.ACTIVE
+                active += r.state == State.ACTIVE
                 moving += any(abs(s) > 0 for s in r.spool_permille)
                 if c % 100 == 0:
                     xs.append(node.pose.cgd_x_m)
@@ -599,7 +600,7 @@ def run_gateway(bus: can.BusABC, machine: Machine, cycle_s: float, cycles: int) 
         busy.append(time.monotonic() - cycle_start[0])
         count["cycles"] += 1
         r = c.report
-        if r.state == GatewayState.ACTIVE:
+        if r.state == State.ACTIVE:
             count["active"] += 1
             if r.spool_permille[0] or r.spool_permille[1]:
                 count["moving"] += 1

@@ -38,11 +38,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gateway.codec import (  # noqa: E402
-    SENSOR_MESSAGES, GatewayDatabase, GatewayState, JoystickFrame, SensorFrame, SensorStatus,
+    SENSOR_MESSAGES, GatewayDatabase, JoystickFrame, SensorFrame, SensorStatus,
 )
 from gateway.config import GatewayConfig  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
 from gateway.kinematics import load_machine  # noqa: E402
+from gateway.safety import State  # noqa: E402
 from gateway.valve import machine_valves, velocity_for_flow_m_s  # noqa: E402
 
 Frame3 = tuple[int, bytes, bool]
@@ -190,9 +191,9 @@ class RandomFrameRun:
     def _operator(self) -> dict[int, int]:
         """Scripted operator: follows the recovery script, else holds enable with a random stick."""
         b = self.config.buttons
-        state = self.core.report.state if self.core.report is not None else GatewayState.INIT
+        state = self.core.report.state if self.core.report is not None else State.INIT
         r = self.rng
-        if not self.script and state in (GatewayState.FAULT, GatewayState.READY, GatewayState.WAIT_NEUTRAL):
+        if not self.script and state in (State.FAULT, State.READY, State.WAIT_NEUTRAL):
             self.script = [{"enable": 0}] * r.randrange(2, 5) + [{"enable": 1}, {"enable": 0}, {"enable": 1}]
         if self.script:
             step = self.script.pop(0)

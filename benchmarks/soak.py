@@ -45,11 +45,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from gateway.codec import GatewayState  # noqa: E402
 from gateway.config import GatewayConfig  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
 from gateway.faultmatrix import RecoveringOperator  # noqa: E402
 from gateway.kinematics import load_machine  # noqa: E402
+from gateway.safety import State  # noqa: E402
 from sim.faults import FaultInjector, FaultSpec  # noqa: E402
 from sim.operators import _enter  # noqa: E402
 from sim.scenarios import build_node  # noqa: E402
@@ -212,7 +212,7 @@ class Soak:
             if self.cycle_had_fault_state:
                 self.faults_raised += 1
                 stats[1] += 1
-                if self.core.report.state == GatewayState.READY:
+                if self.core.report.state == State.READY:
                     self.faults_recovered += 1
                     stats[2] += 1
             else:
@@ -248,7 +248,7 @@ class Soak:
             state = self.core.report.state
             ph = node.operator_state.phase
             if self.phase in ("first", "run"):
-                if state == GatewayState.FAULT:
+                if state == State.FAULT:
                     self.cycle_had_fault_state = True
                 if self.phase == "run":
                     self.cycle_hash.update((k - self.cycle_start_k).to_bytes(4, "little"))
@@ -276,7 +276,7 @@ class Soak:
                 self.phase = "rest_settle"
             elif self.phase == "rest_settle":
                 self.settle_left -= 1
-                if self.settle_left == 0 and state == GatewayState.READY:
+                if self.settle_left == 0 and state == State.READY:
                     self._start_cycle(k, t)
                     if self.cycle_fault is None:
                         self.faultfree += 1

@@ -32,10 +32,11 @@ from gateway.j1939 import (
     parse_id,
     pgn_bytes,
 )
+from gateway.safety import State
 
 __all__ = [
     "ActiveMode", "ButtonState", "CounterCheck", "CounterResult", "Cylinder", "Decoded", "Dtc", "Frame",
-    "GatewayDatabase", "GatewayState", "JoystickFrame", "Lamps", "OtherFrame", "Recommendation", "RejectReason",
+    "GatewayDatabase", "JoystickFrame", "Lamps", "OtherFrame", "Recommendation", "RejectReason",
     "Rejected", "SensorFrame", "SensorStatus", "SpeedMode", "UnfavourableFlag", "ValveFrame", "ValveState",
     "CGD_SPEED_M_S", "COUNTER_SATURATION", "COUNTER_SIGNALS", "UNFAV_SIGNALS", "crc8_j1850", "frame_crc",
 ]
@@ -104,16 +105,6 @@ class ButtonState(enum.IntEnum):
     PRESSED = 1
     ERROR = 2
     NOT_AVAILABLE = 3
-
-
-class GatewayState(enum.IntEnum):
-    """Gateway state machine state, sent in GatewayStatus."""
-
-    INIT = 0
-    WAIT_NEUTRAL = 1
-    READY = 2
-    ACTIVE = 3
-    FAULT = 4
 
 
 class ActiveMode(enum.IntEnum):
@@ -614,7 +605,7 @@ class GatewayDatabase:
 
     def encode_status(
         self,
-        state: GatewayState,
+        state: State,
         mode: ActiveMode,
         speed_mode: SpeedMode,
         speed_cap: float,
@@ -632,7 +623,7 @@ class GatewayDatabase:
                 combined |= UnfavourableFlag(f)
             flags = combined
         raw = {
-            "GatewayState": _check_int("GatewayState", int(state), 0, len(GatewayState) - 1),
+            "GatewayState": _check_int("GatewayState", int(state), 0, len(State) - 1),
             "ActiveMode": _check_int("ActiveMode", int(mode), 0, 1),
             "SpeedMode": _check_int("SpeedMode", int(speed_mode), 0, 1),
             "SpeedCapFactor": round(_check_float("SpeedCapFactor", speed_cap, 0.0, 1.0) / 0.005),

@@ -19,12 +19,11 @@ from typing import Iterable
 from . import coordinator as co
 from . import safety
 from .codec import (
-    ActiveMode, CounterCheck, CounterResult, Frame, GatewayDatabase, GatewayState, JoystickFrame, Rejected,
-    RejectReason, SensorFrame, SpeedMode, ValveState,
+    ActiveMode, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected, RejectReason,
+    SensorFrame, SpeedMode, ValveState,
 )
 from .config import GatewayConfig
 from .estimator import CylinderEstimator
-from .j1939 import Lamps as DmLamps
 from .kinematics import modes
 from .kinematics.geometry import Machine
 
@@ -52,13 +51,6 @@ _EVENT_OF_REJECT = {
 }
 _SOURCE_OF_MESSAGE = {"BJM1": safety.Source.JOYSTICK, "CylBoomPosition": safety.Source.BOOM,
                       "CylArmPosition": safety.Source.ARM, "CylStandPosition": safety.Source.STAND}
-_BUS_RECOMMENDATION = {
-    safety.Recommendation.NONE: modes.Recommendation.NONE,
-    safety.Recommendation.WAIT_FOR_INPUTS: modes.Recommendation.NONE,
-    safety.Recommendation.RELEASE_TO_NEUTRAL: modes.Recommendation.RELEASE_TO_NEUTRAL,
-    safety.Recommendation.PRESS_ENABLE: modes.Recommendation.PRESS_ENABLE,
-    safety.Recommendation.FAULT: modes.Recommendation.FAULT,
-}
 
 
 @dataclass
@@ -66,7 +58,7 @@ class CycleReport:
     """What one cycle decided, for the status frame, the log, the bench and the tests."""
 
     now_s: float
-    state: GatewayState
+    state: safety.State
     mode: ActiveMode
     spool_permille: tuple[float, float, float]
     pose: co.Pose | None
@@ -300,15 +292,14 @@ class GatewayCore:
         spools = self._clamp(pose, out.spool_permille) if moving else co.NEUTRAL  # type: ignore[union-attr]
         self.co_state = new_co if moving else co.reset(self.co_state)
         self.commanded_rods = tuple(out.rod_velocity_m_s) if (moving and out is not None) else (0.0, 0.0, 0.0)  # type: ignore[assignment]
-        state = GatewayState(int(decision.state))
+        state = decision.state
         if self.report is None or state != self.report.state or decision.active_faults != self.report.active_faults:
             faults = ", ".join(f"{f.name} (SPN {f.spn} FMI {f.fmi})" for f in sorted(decision.active_faults,
                                                                                     key=lambda f: f.spn))
             LOG.log(logging.WARNING if decision.active_faults else logging.INFO, "t=%.3f s state %s, faults: %s",
                     now_s, state.name, faults or "none")
         flags = out.flags if (moving and out is not None) else 0
-        rec = int(out.recommendation) if (moving and out is not None) else int(
-            _BUS_RECOMMENDATION[decision.recommendation])
+        rec = int(out.recommendation) if (moving and out is not None) else int(decision.recommendation)
         cap = out.speed_cap if (moving and out is not None) else 0.0
         self.report = CycleReport(now_s, state, self.mode, spools, pose, cap, flags, rec, decision.active_faults,
                                   dict(out.caps) if (moving and out is not None) else {},
@@ -321,7 +312,7 @@ class GatewayCore:
         self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
         self.co_state = co.reset(self.co_state)
         self.commanded_rods = (0.0, 0.0, 0.0)
-        state = GatewayState(int(decision.state))
+        state = decision.state
         self.report = CycleReport(now_s, state, self.mode, co.NEUTRAL, None, 0.0, 0, int(modes.Recommendation.FAULT),
                                   decision.active_faults, {}, (0.0, 0.0))
         return self.neutral_frames()
@@ -344,11 +335,11 @@ class GatewayCore:
             out.append(s)
         return tuple(out)  # type: ignore[return-value]
 
-    def _transmit(self, now_s: float, decision: safety.Decision, spools: tuple[float, ...], state: GatewayState,
+    def _transmit(self, now_s: float, decision: safety.Decision, spools: tuple[float, ...], state: safety.State,
                   pose: co.Pose | None, cap: float, flags: int, rec: int) -> list[Frame]:
         """Valve frames every cycle; status, counters, DM1 (and BAM packets) when they fall due."""
         frames: list[Frame] = []
-        failsafe = state == GatewayState.FAULT
+        failsafe = state == safety.State.FAULT
         for i, s in enumerate(spools):
             s = round(s)
             vs = ValveState.EXTEND if s > 0 else ValveState.RETRACT if s < 0 else ValveState.BLOCK
@@ -367,8 +358,7 @@ class GatewayCore:
             frames.append(self.db.encode_counters(self.counters))
         if decision.dm1_changed or now_s >= self.next_dm1_s:
             self.next_dm1_s = now_s + lp.dm1_period_s
-            lamps = DmLamps(amber_warning=decision.lamps.amber_warning, red_stop=decision.lamps.red_stop)
-            dm1 = self.db.encode_dm1(lamps, list(decision.dtcs))
+            dm1 = self.db.encode_dm1(decision.lamps, list(decision.dtcs))
             frames.append(dm1[0])
             self.pending_tp = deque((now_s + k * lp.bam_gap_s, f) for k, f in enumerate(dm1[1:], start=1))
         while self.pending_tp and self.pending_tp[0][0] <= now_s + 1e-9:

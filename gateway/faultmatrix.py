@@ -38,7 +38,7 @@ from typing import Any, Callable, Iterable, Sequence
 import can
 
 from . import safety
-from .codec import GatewayDatabase, GatewayState, JoystickFrame, Rejected, RejectReason, ValveFrame
+from .codec import GatewayDatabase, JoystickFrame, Rejected, RejectReason, ValveFrame
 from .config import GatewayConfig
 from .core import GatewayCore
 from .j1939 import PGN_DM1, PGN_TP_CM, PGN_TP_DT, Frame, parse_dm1, parse_id, reassemble_bam
@@ -117,11 +117,11 @@ class RecoveringOperator:
         x = pose.cgd_x_m
         shown = None if gateway is None else gateway.state
         ph = s.phase
-        if ph in ("forward", "hold", "back", "resume") and shown is not None and shown != GatewayState.ACTIVE:
+        if ph in ("forward", "hold", "back", "resume") and shown is not None and shown != safety.State.ACTIVE:
             s = _enter(_mark(s, "fault_seen", t_s), "release", t_s)
         elif ph == "startup_deflected" and in_phase >= self.startup_deflected_s:
             s = _enter(s, "release", t_s)
-        elif ph == "neutral" and in_phase >= self.neutral_s and shown == GatewayState.READY:
+        elif ph == "neutral" and in_phase >= self.neutral_s and shown == safety.State.READY:
             s = _enter(s, "enable", t_s)
         elif ph == "enable" and in_phase >= self.enable_settle_s:
             s = replace(_enter(s, "forward", t_s), extra={**s.extra, "x0": x})
@@ -143,19 +143,19 @@ class RecoveringOperator:
                     or in_phase >= self.move_timeout_s:
                 s = _enter(_mark(s, "back_home", t_s) if home else s, "rest" if self.cycle else "done", t_s)
         elif ph == "release" and in_phase >= self.release_s:
-            if shown == GatewayState.FAULT:
+            if shown == safety.State.FAULT:
                 s = _enter(_mark(s, "ack_pressed", t_s), "ack", t_s)
-            elif shown == GatewayState.READY:
+            elif shown == safety.State.READY:
                 s = _enter(_mark(s, "enable_pressed", t_s), "enable_resume", t_s)
         elif ph == "ack" and in_phase >= self.ack_s:
             s = _enter(s, "ack_release", t_s)
         elif ph == "ack_release" and in_phase >= self.release_s:
-            if shown == GatewayState.READY:
+            if shown == safety.State.READY:
                 s = _enter(_mark(_mark(s, "ready_seen", t_s), "enable_pressed", t_s), "enable_resume", t_s)
             else:
                 s = _enter(s, "release", t_s)
         elif ph == "enable_resume" and in_phase >= self.enable_settle_s:
-            if shown == GatewayState.ACTIVE:
+            if shown == safety.State.ACTIVE:
                 s = _enter(_mark(s, "resumed", t_s), "resume" if self.resume_s is not None else "back", t_s)
                 if self.resume_s is None:
                     s = replace(s, anchor=(t_s, pose.cgd_x_m, pose.cgd_y_m))
@@ -600,8 +600,8 @@ def _measure_kill(case: Case, rec: Recorded, row: Row, cycles: list) -> Row:
                           for v in vs if v is not None and v.spool_permille != 0)
     restart = rec.marks.get("restart")
     states = [(t, s) for t, s in rec.states if restart is not None and t >= restart - 1e-9]
-    ready = next((t for t, s in states if s == GatewayState.READY), None)
-    active = next((t for t, s in states if s == GatewayState.ACTIVE), None)
+    ready = next((t for t, s in states if s == safety.State.READY), None)
+    active = next((t for t, s in states if s == safety.State.ACTIVE), None)
     moved = next((t for t, vs in cycles if restart is not None and t >= restart - 1e-9 and
                   any(v is not None and v.spool_permille != 0 for v in vs)), None)
     edges = enable_edges(rec, restart or 0.0)

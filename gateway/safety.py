@@ -14,6 +14,8 @@ from enum import Enum, IntEnum
 from typing import Mapping
 
 from gateway.estimator import EstimatorConfig
+from gateway.j1939 import Lamps
+from gateway.kinematics.modes import Recommendation
 
 SPN_PROPRIETARY_MIN = 520192
 SPN_PROPRIETARY_MAX = 524287
@@ -22,7 +24,7 @@ OCCURRENCE_COUNT_MAX = 126
 
 
 class State(IntEnum):
-    """Supervisor state; the values are transmitted on the bus."""
+    """Supervisor state; GatewayStatus carries it (signal GatewayState) as these values."""
 
     INIT = 0
     WAIT_NEUTRAL = 1
@@ -144,16 +146,6 @@ _COUNTER_FAULT: dict[tuple[Source, EventKind], Fault] = {
 """The fault each up/down error counter raises."""
 
 
-class Recommendation(IntEnum):
-    """What the cab display asks of the operator."""
-
-    NONE = 0
-    WAIT_FOR_INPUTS = 1
-    RELEASE_TO_NEUTRAL = 2
-    PRESS_ENABLE = 3
-    FAULT = 4
-
-
 @dataclass(frozen=True)
 class Limits:
     """Supervisor thresholds, stated as data."""
@@ -241,12 +233,9 @@ class CycleInputs:
             raise ValueError(f"{len(CYLINDERS)} sensor inputs expected, got {len(self.sensors)}")
 
 
-@dataclass(frozen=True)
-class Lamps:
-    """DM1 lamp status: amber while any fault is active, red while its cause is still present."""
-
-    amber_warning: bool = False
-    red_stop: bool = False
+_LAMPS: dict[tuple[bool, bool], Lamps] = {(amber, red): Lamps(amber_warning=int(amber), red_stop=int(red))
+                                           for amber in (False, True) for red in (False, True)}
+"""The four DM1 lamp states the supervisor can report, built once (the lamps are immutable)."""
 
 
 def _zero_counts() -> dict[tuple[Source, EventKind], int]:
@@ -301,7 +290,7 @@ def dm1_dtcs(active_faults: frozenset[Fault] | set[Fault],
 def dm1_lamps(active_faults: frozenset[Fault] | set[Fault],
               present_faults: frozenset[Fault] | set[Fault]) -> Lamps:
     """Amber: a fault is active (latched). Red: an active fault's cause is still present."""
-    return Lamps(amber_warning=bool(active_faults), red_stop=bool(set(active_faults) & set(present_faults)))
+    return _LAMPS[(bool(active_faults), bool(set(active_faults) & set(present_faults)))]
 
 
 def _finite(value: float | None) -> bool:
@@ -458,16 +447,14 @@ def step(state: SupervisorState, inputs: CycleInputs, limits: Limits = Limits()
 
 def _recommend(new: State, present: frozenset[Fault], rest_seen: bool, at_rest: bool,
                js: JoystickInput) -> Recommendation:
-    """Operator prompt for the cab display."""
+    """Operator prompt for the cab display; NONE in INIT, where the state on the bus already says why."""
     if new == State.FAULT:
         if present:
             return Recommendation.FAULT
         return Recommendation.PRESS_ENABLE if rest_seen else Recommendation.RELEASE_TO_NEUTRAL
-    if new == State.INIT:
-        return Recommendation.WAIT_FOR_INPUTS
     if new == State.READY and at_rest:
         return Recommendation.PRESS_ENABLE
-    if new == State.ACTIVE:
+    if new in (State.INIT, State.ACTIVE):
         return Recommendation.NONE
     return Recommendation.RELEASE_TO_NEUTRAL
 

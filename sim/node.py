@@ -16,13 +16,13 @@ from gateway.codec import (
     ActiveMode,
     Frame,
     GatewayDatabase,
-    GatewayState,
     OtherFrame,
 )
 
 from gateway.kinematics.cylinders import joint_angles_from_lengths
 from gateway.kinematics.geometry import Machine
 from gateway.kinematics.inverse import forward
+from gateway.safety import State
 
 from . import machine as mach
 from . import valves
@@ -103,7 +103,7 @@ def gateway_view(db: GatewayDatabase, arbitration_id: int, data: bytes) -> Gatew
         return None
     signals = decoded.signals
     try:
-        state, mode = GatewayState(int(signals["GatewayState"])), ActiveMode(int(signals["ActiveMode"]))
+        state, mode = State(int(signals["GatewayState"])), ActiveMode(int(signals["ActiveMode"]))
     except ValueError:
         return None
     x, y = signals["CgdX"], signals["CgdY"]

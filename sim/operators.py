@@ -14,9 +14,10 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Protocol
 
-from gateway.codec import ActiveMode, GatewayState
+from gateway.codec import ActiveMode
 from gateway.kinematics.cylinders import lever_arms_m
 from gateway.kinematics.geometry import Machine
+from gateway.safety import State
 
 from .machine import Pose
 
@@ -55,7 +56,7 @@ class JoystickCommand:
 class GatewayView:
     """What the operator sees of the gateway on the cab display (from GatewayStatus)."""
 
-    state: GatewayState
+    state: State
     mode: ActiveMode
     cgd_x_m: float | None = None
     cgd_y_m: float | None = None
@@ -123,7 +124,7 @@ would: joystick at neutral, a short enable press every ACK_PERIOD_S until the di
 
 def _ready(gateway: GatewayView | None) -> bool:
     """No display seen (no gateway) counts as ready; otherwise the gateway must show READY."""
-    return gateway is None or gateway.state == GatewayState.READY
+    return gateway is None or gateway.state == State.READY
 
 
 @dataclass(frozen=True)
@@ -200,7 +201,7 @@ class ApproachOperator:
         elif s.phase == "release" and in_phase >= self.release_s:
             s = _enter(s, "done", t_s)
         enable = {self.buttons.enable: 1} if s.phase in ("enable", "forward", "hold", "back", "release") else {}
-        if s.phase == "neutral" and gateway is not None and gateway.state == GatewayState.FAULT:
+        if s.phase == "neutral" and gateway is not None and gateway.state == State.FAULT:
             acknowledge = in_phase >= self.neutral_s and (in_phase % ACK_PERIOD_S) < ACK_PRESS_S
             if acknowledge:
                 enable = {self.buttons.enable: 1}

@@ -17,12 +17,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable, Sequence
 
-from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, GatewayState, OtherFrame, ValveFrame, frame_crc
+from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, OtherFrame, ValveFrame, frame_crc
 from gateway.config import GatewayConfig
 from gateway.core import CycleReport, GatewayCore
 from gateway.j1939 import (PGN_DM1, PGN_TP_CM, PGN_TP_DT, TP_CM_BAM, Dtc, Frame, Lamps, parse_dm1, parse_id,
                            reassemble_bam)
 from gateway.kinematics.geometry import Machine
+from gateway.safety import State
 from sim import machine as mach
 from sim.node import NodeConfig, SimNode
 from sim.operators import JoystickCommand, OperatorState
@@ -123,7 +124,7 @@ class Rig:
         return self.history[-1]
 
     @property
-    def state(self) -> GatewayState:
+    def state(self) -> State:
         return self.last.report.state
 
     def cycle(self, extra: Iterable[RawFrame] = ()) -> Cycle:
@@ -163,14 +164,14 @@ class Rig:
 
     def to_ready(self) -> None:
         """Boot with the joystick neutral until the gateway is READY."""
-        self.run_until(lambda c: c.report.state == GatewayState.READY, 1.0, NEUTRAL)
+        self.run_until(lambda c: c.report.state == State.READY, 1.0, NEUTRAL)
 
     def to_moving(self, push_s: float = 1.0) -> None:
         """READY, enable pressed -> ACTIVE, then the joystick pushed for push_s: the CGD is moving."""
         self.to_ready()
-        self.run_until(lambda c: c.report.state == GatewayState.ACTIVE, 0.2, ENABLED)
+        self.run_until(lambda c: c.report.state == State.ACTIVE, 0.2, ENABLED)
         self.run(push_s, PUSH)
-        assert self.state == GatewayState.ACTIVE, self.last.report.active_faults
+        assert self.state == State.ACTIVE, self.last.report.active_faults
         assert any(s != 0 for s in valve_spools(self.db, self.last.sent)), "not moving"
         assert self.node.machine.velocity_m_s != (0.0, 0.0, 0.0)
 

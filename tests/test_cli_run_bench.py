@@ -17,7 +17,8 @@ import pytest
 
 from gateway import cli
 from gateway.bench import SessionResult
-from gateway.codec import GatewayDatabase, GatewayState, OtherFrame, ValveFrame
+from gateway.codec import GatewayDatabase, OtherFrame, ValveFrame
+from gateway.safety import State
 
 
 @pytest.fixture(autouse=True)
@@ -124,7 +125,7 @@ def test_run_sends_neutral_setpoints_every_cycle(capsys, channel, listener):
     assert sorted(int(v.section) for v in valves[-3:]) == [0, 1, 2]
     status = [db.decode_message(m) for m in msgs if m.arbitration_id == db.ids["GatewayStatus"]]
     assert 2 <= len(status) <= 4  # 100 ms period
-    assert all(isinstance(s, OtherFrame) and s.signals["GatewayState"] == GatewayState.INIT for s in status)
+    assert all(isinstance(s, OtherFrame) and s.signals["GatewayState"] == State.INIT for s in status)
     # the closing line reports what was sent
     cycles = len(valves) // 3 - 1
     assert f"{cycles} cycles" in err and f"out {len(msgs)}" in err

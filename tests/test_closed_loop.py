@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from gateway.bench import ARRIVE_TOL_M, SessionResult, predicted_approach_s, run_session
-from gateway.codec import GatewayState
 from gateway.config import GatewayConfig
+from gateway.safety import State
 
 APPROACHES = ("approach-standard", "approach-diverter")
 MANUAL = "manual-standard"
@@ -81,8 +81,8 @@ def test_clean_run_has_no_fault_and_no_rejected_frame(sessions, name):
     assert r.faults == []
     assert r.rejected == {}
     states = r.trace["gw_state"]
-    assert int(GatewayState.FAULT) not in set(states.tolist())
-    assert int(GatewayState.ACTIVE) in set(states.tolist())
+    assert int(State.FAULT) not in set(states.tolist())
+    assert int(State.ACTIVE) in set(states.tolist())
     assert r.final_state == "READY"
 
 

@@ -21,7 +21,6 @@ from gateway.codec import (
     Dtc,
     Frame,
     GatewayDatabase,
-    GatewayState,
     JoystickFrame,
     Lamps,
     OtherFrame,
@@ -38,6 +37,7 @@ from gateway.codec import (
     crc8_j1850,
     frame_crc,
 )
+from gateway.safety import State
 
 DB = GatewayDatabase()
 BJM1_ID = 0x0CFDD613
@@ -124,7 +124,7 @@ def test_valve_round_trip_and_bytes():
 
 def test_status_round_trip():
     frame = DB.encode_status(
-        GatewayState.ACTIVE, ActiveMode.COORDINATED, SpeedMode.DIVERTER, 0.755, 5.123, -1.2,
+        State.ACTIVE, ActiveMode.COORDINATED, SpeedMode.DIVERTER, 0.755, 5.123, -1.2,
         {UnfavourableFlag.MAX_REACH, UnfavourableFlag.PUMP_FLOW}, Recommendation.APPROACHING_MAX_REACH,
     )
     assert frame.arbitration_id == 0x18FF502A
@@ -134,7 +134,7 @@ def test_status_round_trip():
     assert got.signals["SpeedCapFactor"] == pytest.approx(0.755)
     assert (got.signals["CgdX"], got.signals["CgdY"]) == (5123, -1200)
     assert got.signals["UnfavMaxReach"] == 1 and got.signals["UnfavRodAccel"] == 0
-    unknown = DB.encode_status(GatewayState.INIT, ActiveMode.MANUAL, SpeedMode.STANDARD, 0.0, None, None)
+    unknown = DB.encode_status(State.INIT, ActiveMode.MANUAL, SpeedMode.STANDARD, 0.0, None, None)
     assert unknown.data[2:6] == bytes([0x00, 0x80, 0x00, 0x80])
 
 
@@ -538,7 +538,7 @@ def test_encoders_equal_the_cantools_encoders():
         buttons = [rng.randint(0, 3) for _ in range(12)]
         x_override, y_override = rng.choice([None, 0, 1022, 1023]), rng.choice([None, 1000, 1023])
         _same_outcome(lambda db: db.encode_joystick(x, y, buttons, x_override, y_override))
-        status_args = (rng.choice(list(GatewayState)), rng.choice(list(ActiveMode)), rng.choice(list(SpeedMode)),
+        status_args = (rng.choice(list(State)), rng.choice(list(ActiveMode)), rng.choice(list(SpeedMode)),
                        rng.uniform(-0.01, 1.01), rng.choice([None, rng.uniform(-32.1, 32.1)]),
                        rng.choice([None, rng.uniform(-32.1, 32.1)]), rng.randint(0, 255),
                        rng.choice(list(Recommendation)))

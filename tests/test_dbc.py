@@ -9,7 +9,7 @@ import cantools
 import pytest
 
 from dbc import DBC_PATH
-from gateway import codec
+from gateway import codec, safety
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -142,7 +142,7 @@ def _norm(text: str) -> str:
     [
         ("ValveBoomSetpoint", "ValveState", codec.ValveState),
         ("CylBoomPosition", "SensorStatus", codec.SensorStatus),
-        ("GatewayStatus", "GatewayState", codec.GatewayState),
+        ("GatewayStatus", "GatewayState", safety.State),
         ("GatewayStatus", "ActiveMode", codec.ActiveMode),
         ("GatewayStatus", "SpeedMode", codec.SpeedMode),
         ("GatewayStatus", "Recommendation", codec.Recommendation),

@@ -37,7 +37,7 @@ from gateway import safety
 from gateway.codec import JoystickFrame, RejectReason, SensorFrame
 from gateway.core import STROKE_TOLERANCE_M
 from gateway.kinematics import modes
-from gateway.safety import EventKind, Fault, Source
+from gateway.safety import EventKind, Fault, Source, State
 from sim.operators import JoystickCommand
 
 from gateway_helpers import (
@@ -45,7 +45,6 @@ from gateway_helpers import (
     is_sensor, map_frames, resealed_sensor, seal, sensor_fields, valve_frames, valve_spools,
 )
 
-GatewayState = safety.State
 BOOM, ARM, STAND = 0, 1, 2
 DEFLECTED_NO_ENABLE = JoystickCommand(0.0, 1.0, {})
 LIMITS = safety.Limits()
@@ -339,12 +338,12 @@ def test_fault_stops_reports_and_latches(machine, name):
         if inj.detectable(c):
             detect = c
             break
-        assert c.report.state == GatewayState.ACTIVE, (c.t, c.report.active_faults)
+        assert c.report.state == State.ACTIVE, (c.t, c.report.active_faults)
         assert any(valve_spools(rig.db, c.sent)), f"CGD not driven at {c.t:.2f} s before detection"
     assert detect is not None, "condition never became visible"
     delay_ms = (detect.t - inj.t0) * 1e3
     expected = inj.faults | inj.extra(detect)
-    assert detect.report.state == GatewayState.FAULT, (name, detect.t, detect.report.active_faults)
+    assert detect.report.state == State.FAULT, (name, detect.t, detect.report.active_faults)
     assert detect.report.active_faults == expected
     vf = valve_frames(rig.db, detect.sent)
     assert [v.spool_permille for v in vf] == [0, 0, 0] and all(v.failsafe for v in vf)
@@ -364,26 +363,26 @@ def test_fault_stops_reports_and_latches(machine, name):
     base = NEUTRAL if inj.enable_at_neutral_while_present else DEFLECTED_NO_ENABLE
     if name != "nan-in-command":
         for c in _press_sequence(rig, base):
-            assert c.report.state == GatewayState.FAULT, (c.t, c.report.state)
+            assert c.report.state == State.FAULT, (c.t, c.report.state)
 
     # -- cause removed: still FAULT while deflected, and at neutral until enable -------------------------
     rig.tamper = None
     inj.undo()
     for c in rig.run(0.1, PUSH) + _press_sequence(rig, DEFLECTED_NO_ENABLE, 1) + rig.run(0.2, NEUTRAL):
-        assert c.report.state == GatewayState.FAULT, (c.t, c.report.state, c.report.active_faults)
+        assert c.report.state == State.FAULT, (c.t, c.report.state, c.report.active_faults)
     assert rig.last.report.active_faults, "faults must stay latched until acknowledged"
     assert rig.last.report.recommendation == int(modes.Recommendation.PRESS_ENABLE)
 
     ack = rig.run(0.1, ENABLED)
     edge = _first_cycle_receiving(rig, ack, enable=True)
-    assert [c.report.state for c in ack if c.t < edge.t] == [GatewayState.FAULT] * sum(c.t < edge.t for c in ack)
-    assert all(c.report.state == GatewayState.READY for c in ack if c.t >= edge.t)
+    assert [c.report.state for c in ack if c.t < edge.t] == [State.FAULT] * sum(c.t < edge.t for c in ack)
+    assert all(c.report.state == State.READY for c in ack if c.t >= edge.t)
     assert not edge.report.active_faults
     for c in rig.run(0.1, NEUTRAL):
-        assert c.report.state == GatewayState.READY
+        assert c.report.state == State.READY
     press = rig.run(0.1, ENABLED)
     edge2 = _first_cycle_receiving(rig, press, enable=True)
-    assert edge2.report.state == GatewayState.ACTIVE
+    assert edge2.report.state == State.ACTIVE
 
     # -- no non-zero spool from detection until ACTIVE again; then motion resumes -------------------------
     stopped = [s for t, s in rig.spools_since(detect.t) if t <= edge2.t]
@@ -417,23 +416,23 @@ def test_checksum_four_in_a_row_no_fault_five_in_a_row_fault(machine):
     run = _crc_pattern(rig, "xxxx.....")
     assert [n for _, n in run[:4]] == [1, 2, 3, 4]
     assert max(n for _, n in run) == 4 and run[-1][1] == 0
-    assert all(c.report.state == GatewayState.ACTIVE and any(valve_spools(rig.db, c.sent)) for c, _ in run)
+    assert all(c.report.state == State.ACTIVE and any(valve_spools(rig.db, c.sent)) for c, _ in run)
 
     # 4 bad frames interleaved with good ones: below the threshold, no fault
     run = _crc_pattern(rig, "x.x.x.x." + "." * 8)
     assert max(n for _, n in run) == 1 and run[-1][1] == 0
-    assert all(c.report.state == GatewayState.ACTIVE for c, _ in run)
+    assert all(c.report.state == State.ACTIVE for c, _ in run)
 
     # one bad frame in three, for 0.6 s: the count never builds up
     run = _crc_pattern(rig, "x.." * 20)
     assert max(n for _, n in run) == 1
-    assert all(c.report.state == GatewayState.ACTIVE and not c.report.active_faults for c, _ in run)
+    assert all(c.report.state == State.ACTIVE and not c.report.active_faults for c, _ in run)
     assert rig.core.counters[RejectReason.BAD_CHECKSUM] - rejected0 == 4 + 4 + 20
 
     # 5 in a row: FAULT on the 5th, in that step, spools 0
     run = _crc_pattern(rig, "xxxxx")
     assert [n for _, n in run] == [1, 2, 3, 4, 5]
-    assert [c.report.state for c, _ in run] == [GatewayState.ACTIVE] * 4 + [GatewayState.FAULT]
+    assert [c.report.state for c, _ in run] == [State.ACTIVE] * 4 + [State.FAULT]
     assert Fault.CHECKSUM_BOOM in run[-1][0].report.active_faults
     assert valve_spools(rig.db, run[-1][0].sent) == (0, 0, 0)
     assert rig.core.counters[RejectReason.BAD_CHECKSUM] - rejected0 == 4 + 4 + 20 + 5
@@ -446,7 +445,7 @@ def test_checksum_count_goes_down_on_every_good_frame(machine):
     assert [n for _, n in run] == [1, 2, 3, 4, 3, 2, 1, 0]
     run = _crc_pattern(rig, "x." * 8)
     assert [n for _, n in run] == [1, 0] * 8
-    assert all(c.report.state == GatewayState.ACTIVE and not c.report.active_faults for c, _ in run)
+    assert all(c.report.state == State.ACTIVE and not c.report.active_faults for c, _ in run)
 
 
 # ---- NaN ---------------------------------------------------------------------------------------------------
@@ -456,7 +455,7 @@ def test_nan_command_persisting_refaults_at_once(machine):
     rig = Rig(machine)
     rig.to_moving()
     command_nan(rig)
-    rig.run_until(lambda c: c.report.state == GatewayState.FAULT, 0.02)
+    rig.run_until(lambda c: c.report.state == State.FAULT, 0.02)
     t_fault = rig.t
     for _ in range(3):
         rig.run(0.1, NEUTRAL)
@@ -465,7 +464,7 @@ def test_nan_command_persisting_refaults_at_once(machine):
         rig.run(0.1, ENABLED)
         rig.run(0.1, PUSH)
     states = [c.report.state for c in rig.history if c.t >= t_fault]
-    assert GatewayState.READY in states and GatewayState.FAULT in states
+    assert State.READY in states and State.FAULT in states
     assert all(s == (0, 0, 0) for _, s in rig.spools_since(t_fault))
     assert Fault.NOT_FINITE in rig.last.report.active_faults
 
@@ -489,7 +488,7 @@ def test_nan_joystick_axis_is_not_finite_and_stops(machine):
         c = rig.cycle()
         if any(i == joystick_id for i, _, _ in c.received):
             break
-    assert c.report.state == GatewayState.FAULT and Fault.NOT_FINITE in c.report.active_faults
+    assert c.report.state == State.FAULT and Fault.NOT_FINITE in c.report.active_faults
     assert valve_spools(rig.db, c.sent) == (0, 0, 0)
 
 
@@ -518,7 +517,7 @@ def test_unknown_ids_and_other_sources_are_ignored_and_counted(machine):
         c = rig.cycle(extra=extra)
         if extra:
             junk_at.append(c.t)
-        assert c.report.state == GatewayState.ACTIVE and not c.report.active_faults
+        assert c.report.state == State.ACTIVE and not c.report.active_faults
         assert any(valve_spools(db, c.sent))
     n = len(junk_at)
     assert rig.core.counters[RejectReason.UNKNOWN_ID] == 3 * n
@@ -543,22 +542,22 @@ def test_boot_with_stick_deflected_waits_for_neutral_then_enable(machine):
     rig = Rig(machine)
     boot = rig.run(1.0, PUSH)  # pushed and enable held from power-on
     states = [c.report.state for c in boot]
-    assert set(states) <= {GatewayState.INIT, GatewayState.WAIT_NEUTRAL}
-    assert states[-1] == GatewayState.WAIT_NEUTRAL
+    assert set(states) <= {State.INIT, State.WAIT_NEUTRAL}
+    assert states[-1] == State.WAIT_NEUTRAL
     assert all(valve_spools(rig.db, c.sent) == (0, 0, 0) for c in boot)
     assert rig.node.machine.velocity_m_s == (0.0, 0.0, 0.0)
     assert rig.last.report.recommendation == int(modes.Recommendation.RELEASE_TO_NEUTRAL)
 
     # enable released but still deflected: still waiting; then neutral: READY, yet nothing moves
     for c in rig.run(0.2, DEFLECTED_NO_ENABLE):
-        assert c.report.state == GatewayState.WAIT_NEUTRAL
+        assert c.report.state == State.WAIT_NEUTRAL
     rest = rig.run(0.2, NEUTRAL)
-    assert rest[-1].report.state == GatewayState.READY
+    assert rest[-1].report.state == State.READY
     # deflecting again without enable: no motion in READY
     for c in rig.run(0.3, DEFLECTED_NO_ENABLE) + rig.run(0.06, NEUTRAL):
-        assert c.report.state == GatewayState.READY and valve_spools(rig.db, c.sent) == (0, 0, 0)
+        assert c.report.state == State.READY and valve_spools(rig.db, c.sent) == (0, 0, 0)
     press = rig.run(0.1, ENABLED)
-    assert _first_cycle_receiving(rig, press, enable=True).report.state == GatewayState.ACTIVE
+    assert _first_cycle_receiving(rig, press, enable=True).report.state == State.ACTIVE
     rig.run_until(lambda c: any(valve_spools(rig.db, c.sent)), 0.5, PUSH)
     assert not rig.last.report.active_faults
 
@@ -571,7 +570,7 @@ def test_a_bad_joystick_frame_followed_by_a_good_one_in_the_same_cycle_still_fau
     bad = rig.db.encode_joystick(0.0, 1.0, {ENABLE: 1}, y_raw_override=raw)
     good = rig.db.encode_joystick(0.0, 1.0, {ENABLE: 1})
     c = rig.cycle([(bad.arbitration_id, bad.data, True), (good.arbitration_id, good.data, True)])
-    assert c.report.state == GatewayState.FAULT and fault in c.report.active_faults
+    assert c.report.state == State.FAULT and fault in c.report.active_faults
     assert valve_spools(rig.db, c.sent) == (0, 0, 0)
 
 
@@ -589,7 +588,7 @@ def test_frozen_sensor_while_moving_is_caught(machine):
     t0 = rig.t
     rig.tamper = map_frames(lambda f: is_sensor(rig.db, f, BOOM), freeze)
     cycles = rig.run(0.6)
-    faulted = [c for c in cycles if c.report.state == GatewayState.FAULT]
+    faulted = [c for c in cycles if c.report.state == State.FAULT]
     assert faulted, "a frozen boom sensor during motion must fault"
     first = faulted[0]
     assert first.t - t0 <= 0.5

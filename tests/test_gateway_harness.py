@@ -49,10 +49,11 @@ import pytest
 
 from dbc import DBC_PATH
 from gateway import runtime
-from gateway.codec import SENSOR_MESSAGES, GatewayState, frame_crc
+from gateway.codec import SENSOR_MESSAGES, frame_crc
 from gateway.config import GatewayConfig
 from gateway.core import GatewayCore
 from gateway.j1939 import parse_id
+from gateway.safety import State
 from sim.machine import extensions_at
 
 VALVES = ("ValveBoomSetpoint", "ValveArmSetpoint", "ValveStandSetpoint")
@@ -172,19 +173,19 @@ def test_gateway_through_cantools_tester(harness):
 
     # not ACTIVE: setpoints at 0, gateway waiting for the stick to come back to neutral
     assert h.tester.expect("ValveBoomSetpoint", {"SpoolCommand": 0, "ValveState": 0}, timeout=1.0) is not None
-    assert h.tester.expect("GatewayStatus", {"GatewayState": GatewayState.WAIT_NEUTRAL}, timeout=1.0) is not None
+    assert h.tester.expect("GatewayStatus", {"GatewayState": State.WAIT_NEUTRAL}, timeout=1.0) is not None
     time.sleep(0.2)
-    assert h.tester.expect("GatewayStatus", {"GatewayState": GatewayState.WAIT_NEUTRAL}, timeout=0.3) is not None
+    assert h.tester.expect("GatewayStatus", {"GatewayState": State.WAIT_NEUTRAL}, timeout=0.3) is not None
 
     # neutral -> READY
     t_neutral = time.monotonic()  # taken before the change: the gateway may answer before this thread resumes
     h.stick(**NEUTRAL_STICK)
-    assert h.tester.expect("GatewayStatus", {"GatewayState": GatewayState.READY}, timeout=0.5) is not None
+    assert h.tester.expect("GatewayStatus", {"GatewayState": State.READY}, timeout=0.5) is not None
 
     # enable press -> ACTIVE; still 0 at neutral
     t_enable = time.monotonic()
     h.stick(**ENABLE)
-    assert h.tester.expect("GatewayStatus", {"GatewayState": GatewayState.ACTIVE}, timeout=0.5) is not None
+    assert h.tester.expect("GatewayStatus", {"GatewayState": State.ACTIVE}, timeout=0.5) is not None
     h.tester.flush_input()
     assert h.tester.expect("ValveArmSetpoint", {"SpoolCommand": 0}, timeout=0.2) is not None
 
@@ -195,7 +196,7 @@ def test_gateway_through_cantools_tester(harness):
     arm = h.expect_where("ValveArmSetpoint", lambda m: m["SpoolCommand"] != 0, timeout=0.5)
     assert boom["SpoolCommand"] < 0 and boom["ValveState"] == 2 and boom["FailSafe"] == 0  # 2 = Retract
     assert arm["SpoolCommand"] < 0 and arm["ValveState"] == 2
-    status = h.tester.expect("GatewayStatus", {"GatewayState": GatewayState.ACTIVE}, timeout=0.3)
+    status = h.tester.expect("GatewayStatus", {"GatewayState": State.ACTIVE}, timeout=0.3)
     assert status is not None and status["SpeedCapFactor"] > 0.0
     time.sleep(0.1)
     t_end = time.monotonic()
@@ -205,9 +206,9 @@ def test_gateway_through_cantools_tester(harness):
     before = [s for t, n, s in h.log if n in VALVES and t < t_push]
     assert len(before) > 3 * 25 and all(s["SpoolCommand"] == 0 for s in before)
     # and before the enable press never ACTIVE
-    assert all(s["GatewayState"] in (GatewayState.INIT, GatewayState.WAIT_NEUTRAL, GatewayState.READY)
+    assert all(s["GatewayState"] in (State.INIT, State.WAIT_NEUTRAL, State.READY)
                for t, n, s in h.log if n == "GatewayStatus" and t < t_enable)
-    assert all(s["GatewayState"] in (GatewayState.INIT, GatewayState.WAIT_NEUTRAL)
+    assert all(s["GatewayState"] in (State.INIT, State.WAIT_NEUTRAL)
                for t, n, s in h.log if n == "GatewayStatus" and t < t_neutral)
 
     # setpoints every ~10 ms, status every ~100 ms

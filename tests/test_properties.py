@@ -39,12 +39,13 @@ from gateway.codec import (
 )
 from gateway.config import GatewayConfig
 from gateway.core import GatewayCore
+from gateway.j1939 import Lamps
 from gateway.kinematics import load_machine
-from gateway.kinematics.cylinders import lever_arms_m
+from gateway.kinematics.cylinders import cgd_velocity_from_rods
+from gateway.kinematics.modes import Recommendation
 from gateway.safety import (
     CYLINDERS, OCCURRENCE_COUNT_MAX, CycleInputs, EventKind, Fault, FaultKind, IntegrityEvent, JoystickInput,
-    Lamps, Limits, Recommendation, SensorInput, Source, State, SupervisorState, dm1_dtcs, dm1_lamps, fault_for,
-    step,
+    Limits, SensorInput, Source, State, SupervisorState, dm1_dtcs, dm1_lamps, fault_for, step,
 )
 from gateway.valve import machine_valves, velocity_for_flow_m_s
 
@@ -82,16 +83,10 @@ PROPS = settings(deadline=None, derandomize=True, database=None,
 # ---- helpers ---------------------------------------------------------------------------------------------
 
 def implied_cgd_velocity(rods_m: tuple[float, float, float], spools: tuple[int, int, int]) -> tuple[float, float]:
-    """CGD (vx, vy) the spools would give at the pose of rods_m: valve -> eq. 7 -> lever arms -> links."""
+    """CGD (vx, vy) the spools would give at the pose of rods_m: valve -> eq. 7 -> rod velocities -> CGD."""
     pose = co.pose_from_rods(M, rods_m, (0.0, 0.0, 0.0))
-    v = [velocity_for_flow_m_s(c, valve.flow_l_min(s)) for c, valve, s in zip(M.cylinders, VALVES, spools)]
-    lev = lever_arms_m(M, pose.theta1, pose.theta2, pose.cgd_rad)
-    w1 = v[0] / float(lev[0])
-    w2 = w1 + v[1] / float(lev[1])
-    l1, l2 = M.boom_length_m, M.arm_length_m
-    vx = -l1 * w1 * math.sin(pose.theta1) - l2 * w2 * math.sin(pose.theta2)
-    vy = l1 * w1 * math.cos(pose.theta1) + l2 * w2 * math.cos(pose.theta2)
-    return vx, vy
+    v = tuple(velocity_for_flow_m_s(c, valve.flow_l_min(s)) for c, valve, s in zip(M.cylinders, VALVES, spools))
+    return cgd_velocity_from_rods(M, pose.theta1, pose.theta2, v, pose.cgd_rad)
 
 
 def frame(f) -> tuple[int, bytes, bool]:
@@ -592,7 +587,7 @@ def test_supervisor_invariants_hold_for_any_inputs_and_limits(limits, raw):
             assert js.enable_pressed and not prev_enable and js.neutral and not d.active_faults
         if prev_state == State.INIT and d.state not in (State.INIT, State.FAULT):
             assert d.state == State.WAIT_NEUTRAL
-        rec = {State.INIT: {Recommendation.WAIT_FOR_INPUTS}, State.ACTIVE: {Recommendation.NONE},
+        rec = {State.INIT: {Recommendation.NONE}, State.ACTIVE: {Recommendation.NONE},
                State.WAIT_NEUTRAL: {Recommendation.RELEASE_TO_NEUTRAL},
                State.READY: {Recommendation.PRESS_ENABLE, Recommendation.RELEASE_TO_NEUTRAL},
                State.FAULT: {Recommendation.FAULT, Recommendation.PRESS_ENABLE, Recommendation.RELEASE_TO_NEUTRAL}}

@@ -10,6 +10,8 @@ import pytest
 from hypothesis import HealthCheck, Phase, event, given, settings, target
 from hypothesis import strategies as st
 
+from gateway.j1939 import Lamps
+from gateway.kinematics.modes import Recommendation
 from gateway.safety import (
     CYLINDERS,
     CycleInputs,
@@ -19,9 +21,7 @@ from gateway.safety import (
     FaultKind,
     IntegrityEvent,
     JoystickInput,
-    Lamps,
     Limits,
-    Recommendation,
     SensorInput,
     Source,
     State,
@@ -137,7 +137,7 @@ def test_boots_in_init_silent_without_motion():
     run = Run()
     d = run(js_age=None, sensors=(SensorInput(),) * 3)
     assert (d.state, d.motion_allowed, d.active_faults, d.dm1_changed) == (State.INIT, False, frozenset(), False)
-    assert d.recommendation == Recommendation.WAIT_FOR_INPUTS
+    assert d.recommendation == Recommendation.NONE
 
 
 def test_init_waits_for_every_source_then_wait_neutral():
@@ -412,10 +412,10 @@ def test_dm1_changes_on_fault_on_cause_gone_and_on_recovery_only():
     run = active()
     assert not run(enable=True).dm1_changed
     d = run(enable=True, compute_ok=False)
-    assert d.dm1_changed and d.lamps == Lamps(amber_warning=True, red_stop=True)
+    assert d.dm1_changed and d.lamps == Lamps(amber_warning=1, red_stop=1)
     assert not run(compute_ok=False).dm1_changed
     d = run()
-    assert d.dm1_changed and d.lamps == Lamps(amber_warning=True, red_stop=False)
+    assert d.dm1_changed and d.lamps == Lamps(amber_warning=1)
     assert not run().dm1_changed
     d = run(enable=True)
     assert d.state == State.READY and d.dm1_changed and d.dtcs == () and d.lamps == Lamps()
@@ -439,9 +439,9 @@ def test_dm1_dtcs_sorted_and_clamped():
 
 
 def test_dm1_lamps():
-    assert dm1_lamps(set(), set()) == Lamps(False, False)
-    assert dm1_lamps({Fault.CONFIG}, {Fault.CONFIG}) == Lamps(True, True)
-    assert dm1_lamps({Fault.CONFIG}, set()) == Lamps(True, False)
+    assert dm1_lamps(set(), set()) == Lamps()
+    assert dm1_lamps({Fault.CONFIG}, {Fault.CONFIG}) == Lamps(amber_warning=1, red_stop=1)
+    assert dm1_lamps({Fault.CONFIG}, set()) == Lamps(amber_warning=1)
 
 
 # --- estimator reset, mode toggle, recommendation ----------------------------------------

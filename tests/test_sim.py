@@ -15,7 +15,6 @@ from gateway.codec import (
     ActiveMode,
     Frame,
     GatewayDatabase,
-    GatewayState,
     JoystickFrame,
     RejectReason,
     SensorFrame,
@@ -24,6 +23,7 @@ from gateway.codec import (
 )
 from gateway.kinematics.cylinders import cylinder_lengths, flow_l_min
 from gateway.kinematics.inverse import forward
+from gateway.safety import State
 from gateway.valve import machine_valves, velocity_for_flow_m_s
 from sim import machine as mach
 from sim import valves
@@ -246,7 +246,7 @@ def test_approach_operator_phases_and_buttons(machine):
     x, t, dt = 3.8, 0.0, 0.02
     log = []
     while t < 40.0 and op.phase != "done":
-        cmd = op.command(t, pose_at(machine, x), GatewayView(GatewayState.READY, ActiveMode.COORDINATED))
+        cmd = op.command(t, pose_at(machine, x), GatewayView(State.READY, ActiveMode.COORDINATED))
         log.append((t, op.phase, cmd))
         x = min(max(x + cmd.y * 0.4 * dt, 3.8), 8.0)
         t = round(t + dt, 6)
@@ -280,9 +280,9 @@ def test_approach_operator_waits_for_ready(machine):
     op = Scripted(ApproachOperator())
     p = pose_at(machine, 3.8)
     for k in range(100):
-        op.command(k * 0.02, p, GatewayView(GatewayState.INIT, ActiveMode.COORDINATED))
+        op.command(k * 0.02, p, GatewayView(State.INIT, ActiveMode.COORDINATED))
     assert op.phase == "neutral"
-    op.command(2.0, p, GatewayView(GatewayState.READY, ActiveMode.COORDINATED))
+    op.command(2.0, p, GatewayView(State.READY, ActiveMode.COORDINATED))
     assert op.phase == "enable"
 
 
@@ -330,7 +330,7 @@ def test_manual_operator_toggles_mode_at_neutral_before_enable(machine):
 def test_manual_operator_presses_mode_again_if_the_gateway_stayed_coordinated(machine):
     op = Scripted(ManualLeverOperator(machine))
     p = pose_at(machine, 3.8)
-    coordinated = GatewayView(GatewayState.READY, ActiveMode.COORDINATED)
+    coordinated = GatewayView(State.READY, ActiveMode.COORDINATED)
     presses, was = 0, False
     for k in range(250):
         pressed = op.command(k * 0.02, p, coordinated).pressed(2)
@@ -472,14 +472,14 @@ def test_node_frame_rates_and_valves_move_the_machine(machine):
 
 
 def test_node_sees_the_gateway_status_even_without_a_cgd_estimate(machine):
-    frame = DB.encode_status(GatewayState.READY, ActiveMode.MANUAL, SpeedMode.STANDARD, 1.0, None, None)
+    frame = DB.encode_status(State.READY, ActiveMode.MANUAL, SpeedMode.STANDARD, 1.0, None, None)
     view = gateway_view(DB, *frame)
-    assert view == GatewayView(GatewayState.READY, ActiveMode.MANUAL, None, None)
-    frame = DB.encode_status(GatewayState.ACTIVE, ActiveMode.COORDINATED, SpeedMode.STANDARD, 1.0, 4.2, -0.5)
-    assert gateway_view(DB, *frame) == GatewayView(GatewayState.ACTIVE, ActiveMode.COORDINATED, 4.2, -0.5)
+    assert view == GatewayView(State.READY, ActiveMode.MANUAL, None, None)
+    frame = DB.encode_status(State.ACTIVE, ActiveMode.COORDINATED, SpeedMode.STANDARD, 1.0, 4.2, -0.5)
+    assert gateway_view(DB, *frame) == GatewayView(State.ACTIVE, ActiveMode.COORDINATED, 4.2, -0.5)
     node = SimNode(mach.initial_state_at(machine, 3.8, HEIGHT_M), IdleOperator())
     node.step(0.0, [frame])
-    assert node.gateway.state is GatewayState.ACTIVE and node.summary()["gateway_state"] == "ACTIVE"
+    assert node.gateway.state is State.ACTIVE and node.summary()["gateway_state"] == "ACTIVE"
 
 
 def test_node_faults_apply_to_its_frames(machine):
