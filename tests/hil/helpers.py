@@ -482,9 +482,25 @@ def gateway_loop_figures(proc: Proc) -> dict:
     raise AssertionError(f"gateway printed no loop summary\n{proc.describe()}")
 
 
+def drained(path: Path, quiet_s: float = 0.3, timeout_s: float = 5.0) -> None:
+    """Until a recorder's output file has stopped growing for quiet_s: candump runs SCHED_OTHER below the real-time
+    gateway and sim and may still be reading its socket's backlog; SIGTERM before that would lose the tail."""
+    deadline = time.monotonic() + timeout_s
+    size, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        now_size = path.stat().st_size if path.exists() else 0
+        if now_size != size:
+            size, since = now_size, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.05)
+
+
 def finish(bench: Bench, *procs: Proc, timeout_s: float = 20.0) -> None:
-    """SIGTERM in order and wait for each (so the sim writes its summary and trace, candump flushes)."""
+    """SIGTERM in order and wait for each (so the sim writes its summary and trace, candump has read all and flushes)."""
     for p in procs:
+        if p.name.startswith("candump"):
+            drained(p.out_path)
         if p.alive():
             p.popen.terminate()
             p.wait(timeout_s)

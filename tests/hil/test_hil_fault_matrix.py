@@ -38,6 +38,7 @@ import pytest
 
 from gateway import faultmatrix as fm
 from gateway.codec import GatewayDatabase, SensorFrame
+from gateway.safety import Fault
 from helpers import (
     GATEWAY_RT_PRIORITY, ID_STATUS, ID_VALVES, SIM_RT_PRIORITY, need, read_candump, realtime, spool,
 )
@@ -49,6 +50,8 @@ OUT = ROOT / "out" / "fault_matrix_vcan.json"
 SIM_FAULT_AT_S = 3.0
 WINDOW_S = 0.3
 SIM_DURATION_S = 5.0
+DTC_FOLLOW_S = 0.2
+"""After a sensor timeout that won the race, the expected DTC must be in a DM1 within this time."""
 GATEWAY_SA = 0x2A
 SIM_SAS = (0x13, 0x30, 0x31, 0x32)
 """Source addresses of the sim's joystick and three sensors."""
@@ -139,6 +142,36 @@ def _sim_t0(frames: list[tuple[float, int, bytes]]) -> float:
     return next(t for t, i, _ in frames if (i & 0xFF) != GATEWAY_SA)
 
 
+def _dtcs_until(rec: fm.Recorded, t0: float, t1: float) -> set[tuple[int, int]]:
+    """Every (SPN, FMI) in the gateway's DM1s between t0 and t1."""
+    seen: set[tuple[int, int]] = set()
+    t = t0
+    while (hit := fm.dm1_after(rec, t)) is not None and hit[0] <= t1:
+        seen.update(hit[1])
+        t = hit[0] + 1e-6
+    return seen
+
+
+def _timeout_of_same_sensor(fault: Fault) -> tuple[int, int] | None:
+    """The SENSOR_TIMEOUT DTC of the sensor an innovation / checksum / counter fault is about, if any."""
+    for cyl in ("BOOM", "ARM", "STAND"):
+        if fault.name.endswith("_" + cyl):
+            t = Fault["SENSOR_TIMEOUT_" + cyl]
+            return (t.spn, t.fmi)
+    return None
+
+
+def _state_changes(rec: fm.Recorded, until_s: float) -> list[tuple[float, str]]:
+    """(time, state) at each change of GatewayState in the status frames before until_s: why it was not moving."""
+    out: list[tuple[float, str]] = []
+    for t, i, d, _ in rec.frames:
+        if i == ID_STATUS and t < until_s:
+            state = DB.db.get_message_by_frame_id(i).decode(d, decode_choices=True)["GatewayState"]
+            if not out or out[-1][1] != str(state):
+                out.append((t, str(state)))
+    return out
+
+
 def _stop(p: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int, str, str]:
     if p.poll() is None:
         p.send_signal(sig)
@@ -196,11 +229,18 @@ def test_vcan_fault(vcan_channel, key):
               and any(v is not None and v.spool_permille != 0 for v in vs)]
     row.extra["moving_before_fault"] = len(moving)
     RESULTS[key] = _row_dict(row)
-    assert moving, f"{key}: the CGD was not moving in the 100 ms before the fault (bench too slow?)"
+    assert moving, (f"{key}: the CGD was not moving in the 100 ms before the fault; before it: gateway states "
+                    f"{_state_changes(rec, SIM_FAULT_AT_S)}, DM1 {fm.dm1_after(rec, 0.0)}")
     assert row.neutral_ms is not None, f"{key}: no neutral valve frame set after the fault"
     assert row.non_neutral == 0
+    # In real time a reading rejected by the gate does not refresh the sensor's age, so after a jump or a burst
+    # the sensor timeout (50 ms) races the fifth rejection (40 ms + bus jitter): the first DM1 may carry the
+    # timeout of the same sensor alone, and the expected DTC must then follow within DTC_FOLLOW_S.
+    later = _dtcs_until(rec, SIM_FAULT_AT_S, SIM_FAULT_AT_S + DTC_FOLLOW_S)
     for f in case.expect:
-        assert (f.spn, f.fmi) in [tuple(d) for d in row.dm1], (key, row.dm1_names)
+        first = (f.spn, f.fmi) in [tuple(d) for d in row.dm1]
+        raced = _timeout_of_same_sensor(f) in [tuple(d) for d in row.dm1] and (f.spn, f.fmi) in later
+        assert first or raced, (key, row.dm1_names, sorted(later))
     bound = (case.detect_s if case.detect_s is not None else case.detect_max_s) * 1e3
     row.extra["bound_ms"] = bound
     assert row.neutral_ms <= bound + 2 * 10.0 + 10.0, f"{key}: {row.neutral_ms} ms (real-time jitter allowed: 30 ms)"
@@ -261,7 +301,8 @@ def test_vcan_gateway_killed(vcan_channel):
     rec_bus.wait_for_gateway(gw)
     sim = _sim(vcan_channel, ())
     try:
-        time.sleep(SIM_FAULT_AT_S)
+        rec_bus.wait_for_motion()
+        time.sleep(1.0)
         gw.send_signal(signal.SIGKILL)
         gw.wait(timeout=5)
         sim_rc, sim_out, _ = _stop(sim) if sim.wait(timeout=SIM_DURATION_S + 20) is None else _stop(sim)
