@@ -31,6 +31,9 @@ VERTICAL_DEV_MAX_M = 0.020
 """The virtual-bus bench gives 6.9 mm; 20 mm leaves room for the real-time jitter of two processes."""
 APPROACH_TOL = 0.10
 SESSION_TIMEOUT_S = 90.0
+BCM_TOL_MS = 0.5
+BCM_MIN_SHARE = 0.99
+"""At least this share of the BCM-sent periods within BCM_TOL_MS of nominal."""
 
 
 @pytest.fixture(scope="module")
@@ -165,8 +168,18 @@ def test_periods_hold(approach, figures):
     res = {"valve_boom_ms": valve, "status_ms_bcm": status, "counters_ms_bcm": counters, "dm1_ms_bcm": dm1,
            "valve_sets_per_s": round((len(sets) - 1) / span, 2), "gateway_loop": approach["loop"],
            "bus_frames_per_s": round(len(dump) / (dump[-1].t - dump[0].t), 1)}
+    # The kernel's timer holds the period to a few µs; a loop-sent frame (sd 0.3-1 ms) would miss this often.
+    # The share, not the max: now and then the one-vCPU guest as a whole stalls for tens of ms (seen once: a
+    # 131 ms status period), which delays the guest kernel's timer too; the BCM keeps its phase after it.
+    nominal = {"status": (ID_STATUS, status, 100.0), "counters": (ID_COUNTERS, counters, 1000.0)}
+    for name, (fid, _, period) in nominal.items():
+        ts = [r.t for r in dump if r.fid == fid and t0 <= r.t <= t1]
+        res[f"{name}_within_{BCM_TOL_MS:g}ms"] = round(
+            sum(abs((b - a) * 1000.0 - period) <= BCM_TOL_MS for a, b in zip(ts, ts[1:])) / (len(ts) - 1), 4)
     figures(res)
     assert abs(valve["mean"] - CYCLE_S * 1000) <= 0.5, res
-    for name, p, period in (("status", status, 100.0), ("counters", counters, 1000.0)):
+    for name, (_, p, period) in nominal.items():
         assert abs(p["mean"] - period) <= 0.5, (name, res)
-        assert p["max"] - p["min"] <= 2.0, (f"{name}: the kernel-timed period varies by more than 2 ms", res)
+        share = res[f"{name}_within_{BCM_TOL_MS:g}ms"]
+        assert share >= BCM_MIN_SHARE, (f"{name}: only {share:.1%} of the kernel-timed periods within "
+                                        f"{BCM_TOL_MS} ms of {period} ms", res)
