@@ -24,23 +24,22 @@ own summary reports the setpoint timeouts.
 from __future__ import annotations
 
 import json
-import math
-import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from gateway import faultmatrix as fm
 from gateway.codec import GatewayDatabase, SensorFrame
-from gateway.safety import Fault
+from gateway.safety import CYLINDERS, Fault, FaultKind, fault_for
 from helpers import (
-    GATEWAY_RT_PRIORITY, ID_STATUS, ID_VALVES, SIM_RT_PRIORITY, need, read_candump, realtime, spool,
+    GATEWAY_RT_PRIORITY, ID_STATUS, SIM_RT_PRIORITY, moving, need, raise_rcvbuf, read_candump, realtime,
 )
 
 pytestmark = [pytest.mark.hil, pytest.mark.hil_matrix]
@@ -72,7 +71,7 @@ class Recorder:
         filters = None if source_addresses is None else [
             {"can_id": sa, "can_mask": 0xFF, "extended": True} for sa in source_addresses]
         self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True, can_filters=filters)
-        self.bus.socket.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 16 * 1024 * 1024)
+        raise_rcvbuf(self.bus.socket, 16 * 1024 * 1024)
         self.frames: list[tuple[float, int, bytes]] = []
         self._stop = False
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -99,7 +98,7 @@ class Recorder:
         """Until a valve setpoint with a non-zero spool command is on the bus."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if any(i in ID_VALVES and spool(d) != 0 for _, i, d in self.frames[-60:]):
+            if moving(self.frames):
                 return
             time.sleep(0.05)
         raise AssertionError(f"the valves did not move within {timeout_s:g} s")
@@ -154,11 +153,10 @@ def _dtcs_until(rec: fm.Recorded, t0: float, t1: float) -> set[tuple[int, int]]:
 
 def _timeout_of_same_sensor(fault: Fault) -> tuple[int, int] | None:
     """The SENSOR_TIMEOUT DTC of the sensor an innovation / checksum / counter fault is about, if any."""
-    for cyl in ("BOOM", "ARM", "STAND"):
-        if fault.name.endswith("_" + cyl):
-            t = Fault["SENSOR_TIMEOUT_" + cyl]
-            return (t.spn, t.fmi)
-    return None
+    if fault.source not in CYLINDERS:
+        return None
+    t = fault_for(FaultKind.TIMEOUT, fault.source)
+    return (t.spn, t.fmi)
 
 
 def _state_changes(rec: fm.Recorded, until_s: float) -> list[tuple[float, str]]:
@@ -170,6 +168,23 @@ def _state_changes(rec: fm.Recorded, until_s: float) -> list[tuple[float, str]]:
             if not out or out[-1][1] != str(state):
                 out.append((t, str(state)))
     return out
+
+
+@contextmanager
+def _session(channel: str, sim_faults: tuple[str, ...] = (),
+             rec: Recorder | None = None) -> Iterator[tuple[Recorder, subprocess.Popen, subprocess.Popen]]:
+    """A recorder, the gateway (up: its first status seen), then the sim; both stopped however the case ends."""
+    rec = rec if rec is not None else Recorder(channel)
+    gw = _gateway(channel)
+    try:
+        rec.wait_for_gateway(gw)
+        sim = _sim(channel, sim_faults)
+        try:
+            yield rec, gw, sim
+        finally:
+            _stop(sim)
+    finally:
+        _stop(gw)
 
 
 def _stop(p: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int, str, str]:
@@ -207,15 +222,8 @@ def _write_results():
 @pytest.mark.parametrize("key", VCAN_CASES)
 def test_vcan_fault(vcan_channel, key):
     case = next(c for c in fm.cases() if c.key == key)
-    rec_bus = Recorder(vcan_channel)
-    gw = _gateway(vcan_channel)
-    rec_bus.wait_for_gateway(gw)
-    sim = _sim(vcan_channel, tuple(_shift(f) for f in case.sim_faults))
-    try:
+    with _session(vcan_channel, tuple(_shift(f) for f in case.sim_faults)) as (rec_bus, _, sim):
         sim.wait(timeout=SIM_DURATION_S + 20)
-    finally:
-        _stop(sim)
-        _stop(gw)
     frames = rec_bus.close()
     t0 = _sim_t0(frames)
     rec = _recorded(frames, t0)
@@ -254,22 +262,18 @@ def test_vcan_flood(vcan_channel, tmp_path):
     dump_path = tmp_path / "flood.log"
     with open(dump_path, "wb") as out:
         dump = subprocess.Popen([need("candump"), "-L", f"{vcan_channel},{fm.FLOOD_ID:08X}:1FFFFFFF"], stdout=out)
-    gw = _gateway(vcan_channel)
-    rec_bus.wait_for_gateway(gw)
-    sim = _sim(vcan_channel, ())
     per_s = fm.BUS_BITRATE / fm.frame_bits(8)
     n = round(WINDOW_S * per_s)
     try:
-        rec_bus.wait_for_motion()
-        time.sleep(1.0)
-        # cangen (C) paces the flood at the 250 kbit/s full-load rate; a Python sender would starve the sim
-        subprocess.run([need("cangen"), vcan_channel, "-e", "-I", f"{fm.FLOOD_ID:08X}", "-L", "8", "-D",
-                        "0000000000000000", "-g", f"{1e3 / per_s:.3f}", "-n", str(n)], check=True, timeout=30,
-                       capture_output=True)
-        sim.wait(timeout=SIM_DURATION_S + 20)
+        with _session(vcan_channel, rec=rec_bus) as (_, _, sim):
+            rec_bus.wait_for_motion()
+            time.sleep(1.0)
+            # cangen (C) paces the flood at the 250 kbit/s full-load rate; a Python sender would starve the sim
+            subprocess.run([need("cangen"), vcan_channel, "-e", "-I", f"{fm.FLOOD_ID:08X}", "-L", "8", "-D",
+                            "0000000000000000", "-g", f"{1e3 / per_s:.3f}", "-n", str(n)], check=True, timeout=30,
+                           capture_output=True)
+            sim.wait(timeout=SIM_DURATION_S + 20)
     finally:
-        _stop(sim)
-        _stop(gw)
         _stop(dump)
     frames = rec_bus.close()
     t0 = _sim_t0(frames)
@@ -296,19 +300,13 @@ def test_vcan_flood(vcan_channel, tmp_path):
 
 def test_vcan_gateway_killed(vcan_channel):
     case = next(c for c in fm.cases() if c.key == "gateway_killed")
-    rec_bus = Recorder(vcan_channel)
-    gw = _gateway(vcan_channel)
-    rec_bus.wait_for_gateway(gw)
-    sim = _sim(vcan_channel, ())
-    try:
+    with _session(vcan_channel) as (rec_bus, gw, sim):
         rec_bus.wait_for_motion()
         time.sleep(1.0)
         gw.send_signal(signal.SIGKILL)
         gw.wait(timeout=5)
-        sim_rc, sim_out, _ = _stop(sim) if sim.wait(timeout=SIM_DURATION_S + 20) is None else _stop(sim)
-    finally:
-        _stop(sim)
-        _stop(gw)
+        sim.wait(timeout=SIM_DURATION_S + 20)
+        _, sim_out, _ = _stop(sim)
     frames = rec_bus.close()
     t0 = _sim_t0(frames)
     rec = _recorded(frames, t0)
@@ -347,7 +345,8 @@ def test_vcan_bad_config(vcan_channel, tmp_path):
     bad.write_text(fm.BAD_CONFIG, encoding="utf-8")
     rec_bus = Recorder(vcan_channel)
     gw = _gateway(vcan_channel, "--config", str(bad))
-    rc, _, err = _stop(gw) if gw.wait(timeout=20) is not None else _stop(gw)
+    gw.wait(timeout=20)
+    rc, _, err = _stop(gw)
     time.sleep(0.5)
     frames = rec_bus.close()
     line = err.strip().splitlines()[-1].replace(str(bad), "bad.toml") if err.strip() else ""
