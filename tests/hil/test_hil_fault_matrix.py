@@ -286,7 +286,11 @@ def test_vcan_flood(vcan_channel, tmp_path):
     cycles = fm.valve_cycles(rec)
     window = [t for t, _ in cycles if rec.fault_t_s <= t <= t_end]
     gaps = [b - a for a, b in zip(window, window[1:])]
+    # the sim ends after SIM_DURATION_S and the gateway then rightly times out its inputs (whether its DM1 says so
+    # before the test stops it is a race): only DTCs before the sim's last frame are the flood's
+    sim_end = max(t for t, _, _, sender in rec.frames if sender == "sim")
     dm1 = fm.dm1_after(rec, rec.fault_t_s)
+    dm1 = dm1 if dm1 is not None and dm1[0] <= sim_end else None
     row = fm.Row(case.key, case.fault, f"third process: id {fm.FLOOD_ID:#010x} DLC 8 at 250 kbit/s equivalent "
                  f"({per_s:.0f} frames/s) for {WINDOW_S:g} s", rec.fault_t_s, None, None,
                  [] if dm1 is None else dm1[1], [], "", case.detect, None, None)

@@ -47,6 +47,7 @@ def test_flood_of_unknown_ids(bench, figures):
     flood.stop()
     n1, t1 = _tx_packets(bench.channel), time.time()
     time.sleep(1.5)  # the next GatewayCounters (1 s)
+    t_stop = time.time()  # the sim stops next: the gateway's timeouts after that are right, not the flood's doing
     finish(bench, sim, gw, dump)
 
     recs = read_candump(dump.out_path)
@@ -55,7 +56,7 @@ def test_flood_of_unknown_ids(bench, figures):
     sets = [s for s in valve_sets(recs) if t0 <= s[0] <= t1]
     states = {decode(ID_STATUS, r.data)["GatewayState"] for r in recs if r.fid == ID_STATUS and t0 <= r.t <= t1 + 0.2}
     counters = [decode(ID_COUNTERS, r.data) for r in recs if r.fid == ID_COUNTERS and r.t > t0]
-    dtcs = [d for _, d in dm1_dtcs_after(recs, t0) if d]
+    dtcs = [d for t, d in dm1_dtcs_after(recs, t0) if d and t < t_stop]
     res = {
         "flood_frames": n1 - n0, "flood_s": round(t1 - t0, 2),
         "bus_frames_per_s_during_flood": round((n1 - n0) / (t1 - t0)),
