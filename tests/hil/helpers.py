@@ -432,6 +432,47 @@ class Timer:
         return round(time.monotonic() - self.t0, 2)
 
 
+# --------------------------------------------------------------------------- CPU left free
+_SPIN = ("import signal, sys, time\n"
+         "stop = []\n"
+         "signal.signal(signal.SIGTERM, lambda *_: stop.append(1))\n"
+         "n, t0 = 0, time.monotonic()\n"
+         "while not stop:\n"
+         "    for _ in range(20000):\n"
+         "        pass\n"
+         "    n += 1\n"
+         "print(n, time.monotonic() - t0, flush=True)\n")
+
+
+class Spinner:
+    """A SCHED_IDLE process that counts loops: its rate beside the bench, over its rate on the idle guest, is the
+    share of the vCPU the bench leaves free. Not per-process CPU times: in the UML guest they are counted in whole
+    ticks (sum_exec_runtime in 10 ms steps, utime/stime sampled), and a 10 ms loop that wakes in phase with the
+    tick shows as 0 % or 100 %."""
+
+    def __init__(self, workdir: Path, name: str = "spinner") -> None:
+        self.out = workdir / f"{name}.out"
+        chrt = shutil.which("chrt")
+        prefix = [chrt, "-i", "0"] if chrt else []
+        self.popen = subprocess.Popen([*prefix, PYTHON, "-c", _SPIN], stdout=open(self.out, "w"),
+                                      stderr=subprocess.DEVNULL)
+        time.sleep(0.2)  # started (imports done) before the window counts
+
+    def stop(self) -> float:
+        """Loops per second over its run."""
+        self.popen.terminate()
+        self.popen.wait(timeout=10)
+        n, dt = self.out.read_text().split()
+        return int(n) / float(dt)
+
+
+def idle_rate(workdir: Path, seconds: float = 1.5) -> float:
+    """The spinner's loops per second on the guest as it is now (nothing under test running)."""
+    sp = Spinner(workdir, "spinner-idle")
+    time.sleep(seconds)
+    return sp.stop()
+
+
 # --------------------------------------------------------------------------- a gateway + sim session
 def start_pair(bench: Bench, scenario: str = "approach", *, sim_duration_s: float = 40.0,
                gw_duration_s: float = 90.0, sim_extra: Sequence[str] = (), gw_env=None,

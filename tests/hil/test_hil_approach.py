@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from helpers import (
-    CYCLE_S, DBC, ID_COUNTERS, ID_DM1, ID_STATUS, ID_VALVES, PYTHON, Bench, Timer, finish, gateway_loop_figures,
-    periods_ms, read_candump, read_gateway_log, sim_summary, start_pair, valve_sets, wait_stderr,
+    CYCLE_S, DBC, ID_COUNTERS, ID_DM1, ID_STATUS, ID_VALVES, PYTHON, Bench, Spinner, Timer, finish, gateway_loop_figures,
+    idle_rate, periods_ms, read_candump, read_gateway_log, sim_summary, start_pair, valve_sets, wait_stderr,
 )
 
 pytestmark = pytest.mark.hil
@@ -44,9 +44,13 @@ def approach(vcan_channel, tmp_path_factory):
     timer = Timer()
     try:
         dump = bench.candump()
+        idle = idle_rate(workdir)
         gw, sim = start_pair(bench, "approach", sim_duration_s=60.0)
         bench.stop_monitor()
+        wait_stderr(sim, "op=forward", SESSION_TIMEOUT_S, bench)
+        spinner = Spinner(workdir)
         wait_stderr(sim, "op=done", SESSION_TIMEOUT_S, bench)
+        free = spinner.stop() / idle
         finish(bench, sim, gw)
         finish(bench, dump)
         assert gw.popen.returncode == 0, f"gateway exited {gw.popen.returncode}\n{bench.describe()}"
@@ -56,7 +60,7 @@ def approach(vcan_channel, tmp_path_factory):
             "bench": bench, "workdir": workdir, "wall_s": timer.elapsed(),
             "summary": sim_summary(sim), "trace": dict(np.load(workdir / "sim.npz")),
             "loop": gateway_loop_figures(gw), "dump": read_candump(dump.out_path), "tx": tx, "rx": rx,
-            "dump_path": dump.out_path,
+            "dump_path": dump.out_path, "vcpu_free": free,
         }
     finally:
         bench.close()
@@ -79,6 +83,7 @@ def test_approach_reaches_max_reach_on_time(approach, figures):
         "session_wall_s": approach["wall_s"], "gateway_loop": approach["loop"],
         "sim_late_steps": summary["late_steps"], "sim_missed_sensor_ticks": summary["stats"]["missed_sensor_ticks"],
         "sim_valve_timeouts": summary["valve_timeouts"], "final_gateway_state": summary["gateway_state"],
+        "bench_vcpu_share": round(1.0 - approach["vcpu_free"], 3),
     }
     diag = f"{json.dumps(result)}\n{approach['bench'].describe()}"
     assert start is not None, f"the operator never pushed forward\n{diag}"
