@@ -7,7 +7,7 @@ GatewayCore and SimNode in lock-step, directly (no python-can bus, for speed): e
 steps with the valve frames the gateway sent in the previous cycle (the same Frame bytes a bus would carry)
 and the gateway steps with the frames the SimNode sent now. The SimNode trace is off (trace_period_s huge).
 
-The operator (gateway.faultmatrix.RecoveringOperator, cycling) repeats approach 3.8 -> 8.0 m and return;
+The operator (verification.faultmatrix.RecoveringOperator, cycling) repeats approach 3.8 -> 8.0 m and return;
 after a fault it does what the cab display asks (neutral, enable, enable) and goes back home. Between cycles
 the driver re-homes the machine: at rest, the rods creep (0.1 mm per cycle, well inside the estimator's gate)
 to the exact start state, then, on a cycle number that is a multiple of 16 (so every rolling counter has the
@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT))
 
 from gateway.config import GatewayConfig  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
-from gateway.faultmatrix import RecoveringOperator  # noqa: E402
+from verification.faultmatrix import RecoveringOperator  # noqa: E402
 from gateway.kinematics import load_machine  # noqa: E402
 from gateway.safety import State  # noqa: E402
 from sim.faults import FaultInjector, FaultSpec  # noqa: E402

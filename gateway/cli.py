@@ -258,16 +258,15 @@ def run_run(args: argparse.Namespace) -> int:
 
 
 def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register `gateway bench`: the main job on a fresh machine (no hardware, no root)."""
-    from .bench import SESSIONS
-
+    """Register `gateway bench`: the main job on a fresh machine (no hardware, no root). Its sessions are checked
+    when it runs, so that building the parser (as `gateway run` does) imports nothing of the verification layer."""
     p = subparsers.add_parser(
         "bench", help="gateway + simulated machine + scripted operator on python-can's virtual bus",
         description="Run the gateway, the simulated LP-19 and a scripted operator together on python-can's "
                     "in-process virtual bus: the coordinated approach in each speed mode and the manual-lever "
                     "baseline. Prints progress and a summary table; writes frame logs and PNG plots.")
-    p.add_argument("--session", action="append", choices=list(SESSIONS), dest="sessions",
-                   help="run only this session (repeatable; default: all)")
+    p.add_argument("--session", action="append", dest="sessions", metavar="NAME",
+                   help="run only this session (repeatable; default: all; an unknown name lists them)")
     p.add_argument("--out", default="out/bench", metavar="DIR", help="where logs and plots go (default %(default)s)")
     p.add_argument("--clock", choices=("sim", "real"), default="sim",
                    help="simulated lock-step clock (fast, reproducible; default) or real time")
@@ -281,8 +280,11 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_bench_command(args: argparse.Namespace) -> int:
     """`gateway bench`."""
-    from .bench import SESSIONS, run_bench
+    from verification.bench import SESSIONS, run_bench
 
+    for name in args.sessions or ():
+        if name not in SESSIONS:
+            raise UsageError(f"--session {name}: no such session (choose from {', '.join(SESSIONS)})")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: is not a directory")

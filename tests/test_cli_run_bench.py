@@ -16,7 +16,7 @@ import can
 import pytest
 
 from gateway import cli
-from gateway.bench import SessionResult
+from verification.bench import SessionResult
 from gateway.codec import GatewayDatabase, OtherFrame, ValveFrame
 from gateway.safety import State
 

@@ -1,4 +1,4 @@
-"""Closed loop: the gateway and the simulated LP-19 on python-can's virtual bus (gateway.bench.run_session).
+"""Closed loop: the gateway and the simulated LP-19 on python-can's virtual bus (verification.bench.run_session).
 
 Lock-step clock: each session is 16-28 s of machine time in about 2-4 s of wall time; the three sessions run
 once per module (fixture ``sessions``) and every test reads their results. The figures are printed
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gateway.bench import ARRIVE_TOL_M, SessionResult, predicted_approach_s, run_session
+from verification.bench import ARRIVE_TOL_M, SessionResult, predicted_approach_s, run_session
 from gateway.config import GatewayConfig
 from gateway.safety import State
 

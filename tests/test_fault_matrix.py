@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from gateway import faultmatrix as fm
+from verification import faultmatrix as fm
 
 CYCLE_MS = 10.0
 EPS_MS = 1e-6
@@ -106,4 +106,4 @@ def test_doc_is_the_generators_output(rows):
     doc = fm.DOC_PATH.read_text(encoding="utf-8")
     expected = fm.render(list(rows.values()), None)
     assert fm.virtual_part(doc) == fm.virtual_part(expected), \
-        "docs/fault_matrix.md is stale: run .venv/bin/python -m gateway.faultmatrix"
+        "docs/fault_matrix.md is stale: run .venv/bin/python -m verification.faultmatrix"

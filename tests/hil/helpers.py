@@ -43,7 +43,7 @@ GATEWAY_RT_PRIORITY = 40
 SIM_RT_PRIORITY = 30
 """The simulated machine stands for ECUs with CPUs of their own: real-time too, below the gateway."""
 SIM_STEP_MS = 2.0
-"""The sim's loop step, as in the virtual-bus bench (gateway.bench.SIM_STEP_S); 1 ms costs twice the CPU."""
+"""The sim's loop step, as in the virtual-bus bench (verification.bench.SIM_STEP_S); 1 ms costs twice the CPU."""
 _RT: list[str] | None = None
 
 

@@ -67,7 +67,7 @@ def approach(vcan_channel, tmp_path_factory):
 
 
 def test_approach_reaches_max_reach_on_time(approach, figures):
-    from gateway.bench import predicted_approach_s
+    from verification.bench import predicted_approach_s
     from gateway.config import GatewayConfig
     from gateway.kinematics import load_machine
 

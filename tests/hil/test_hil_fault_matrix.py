@@ -3,14 +3,14 @@
 Marker hil_matrix (also hil). Run it by hand with:
 
     deploy/hil/run-in-guest -- .venv/bin/python -m pytest -m hil_matrix tests/hil/test_hil_fault_matrix.py -q
-    .venv/bin/python -m gateway.faultmatrix --merge-vcan out/fault_matrix_vcan.json
+    .venv/bin/python -m verification.faultmatrix --merge-vcan out/fault_matrix_vcan.json
 
 Each case starts `gateway run --interface socketcan --channel vcan0`, waits for its first GatewayStatus (Python
 starts in 2-3 s in the guest; a sim started earlier has its operator push the stick before the gateway is up, and
 the gateway rightly waits for neutral), then `python -m sim --scenario approach --fault ...` with the fault at
 SIM_FAULT_AT_S of the sim's clock (the CGD is moving by then), and records every frame in this process
 (python-can socketcan, kernel timestamps, large receive buffer; the flood case records the flood with candump).
-The figures are measured from the frames with the same code as the virtual bus (gateway.faultmatrix.measure).
+The figures are measured from the frames with the same code as the virtual bus (verification.faultmatrix.measure).
 The fault's first frame is taken on the sim's clock: the sim's first frame on the bus is its t = 0. The gateway
 and the sim run SCHED_FIFO 40 / 30 with LP19_HIL_RT=1, as in the other HIL tests.
 
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway import faultmatrix as fm
+from verification import faultmatrix as fm
 from gateway.codec import GatewayDatabase, SensorFrame
 from gateway.safety import CYLINDERS, Fault, FaultKind, fault_for
 from helpers import (

@@ -23,11 +23,11 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from .config import GatewayConfig
-from .core import GatewayCore
-from .kinematics import load_machine, motion
-from .kinematics.geometry import CYLINDER_NAMES, Machine
-from .runtime import FrameLog
+from gateway.config import GatewayConfig
+from gateway.core import GatewayCore
+from gateway.kinematics import load_machine, motion
+from gateway.kinematics.geometry import CYLINDER_NAMES, Machine
+from gateway.runtime import FrameLog
 
 SESSIONS: dict[str, tuple[str, str]] = {
     "approach-standard": ("approach", "standard"),
