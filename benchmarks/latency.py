@@ -66,7 +66,7 @@ if str(ROOT) not in sys.path:
 import can  # noqa: E402
 
 from gateway.codec import GatewayDatabase  # noqa: E402
-from gateway.config import GatewayConfig, LoopConfig  # noqa: E402
+from gateway.config import ButtonConfig, GatewayConfig, LoopConfig  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
 from gateway.kinematics import load_machine  # noqa: E402
 from gateway.kinematics.geometry import Machine  # noqa: E402
@@ -75,7 +75,7 @@ from gateway.runtime import LoopStats, run_realtime  # noqa: E402
 from gateway.safety import State  # noqa: E402
 from sim import machine as mach  # noqa: E402
 from sim.node import NodeConfig, SimNode  # noqa: E402
-from sim.operators import ButtonMap, GatewayView, JoystickCommand, OperatorState, _enter  # noqa: E402
+from sim.operators import GatewayView, JoystickCommand, OperatorState, _enter  # noqa: E402
 from sim.scenarios import pump_capacity_l_min  # noqa: E402
 
 # ----------------------------------------------------------------------------------------------- constants
@@ -129,7 +129,7 @@ class SweepOperator:
     enable_settle_s: float = 0.2
     rearm_s: float = 0.5
     neutral_timeout_s: float = 5.0
-    buttons: ButtonMap = ButtonMap()
+    buttons: ButtonConfig = ButtonConfig()
 
     def start(self) -> OperatorState:
         return OperatorState("neutral", (("neutral", 0.0),), extra={"rearms": 0, "inactive_since": None})

@@ -86,12 +86,6 @@ def diverter_on(request: Request) -> bool:
     return request.speed_m_s > DIVERTER_SPEED_M_S + 1e-9
 
 
-def pump_capacity_l_min(machine: Machine, diverter: bool) -> float:
-    """Pump flow available to the cylinders, with the diverter's flow added when it is on."""
-    h = machine.hydraulics
-    return h.pump_flow_l_min + (h.diverter_flow_l_min if diverter else 0.0)
-
-
 @dataclass(frozen=True)
 class CylinderSummary:
     """Peaks and stroke use of one cylinder over the path."""
@@ -190,7 +184,7 @@ def analyze(machine: Machine, request: Request) -> Analysis:
     if not 2 <= t.size <= MAX_SAMPLES:
         raise RequestError(f"{t.size} samples requested; 2 to {MAX_SAMPLES} are supported")
     diverter = diverter_on(request)
-    cap = pump_capacity_l_min(machine, diverter)
+    cap = machine.hydraulics.pump_capacity_l_min(diverter)
     data, flags = _evaluate(machine, path, profile, t, cap)
     _check_strokes(machine, data)
     speed = np.hypot(_col(data, "cgd_vx_m_s"), _col(data, "cgd_vy_m_s"))

@@ -18,6 +18,8 @@ import cantools
 from cantools.database.can import Message
 
 from dbc import DBC_PATH
+from gateway import actuators
+from gateway.actuators import ACTUATORS
 from gateway.kinematics.modes import Mode as UnfavourableFlag
 from gateway.kinematics.modes import Recommendation
 from gateway.j1939 import (
@@ -35,7 +37,7 @@ from gateway.j1939 import (
 from gateway.safety import State
 
 __all__ = [
-    "ActiveMode", "ButtonState", "CounterCheck", "CounterResult", "Cylinder", "Decoded", "Dtc", "Frame",
+    "ActiveMode", "ButtonState", "CounterCheck", "CounterResult", "CylinderIndex", "Decoded", "Dtc", "Frame",
     "GatewayDatabase", "JoystickFrame", "Lamps", "OtherFrame", "Recommendation", "RejectReason",
     "Rejected", "SensorFrame", "SensorStatus", "SpeedMode", "UnfavourableFlag", "ValveFrame", "ValveState",
     "CGD_SPEED_M_S", "COUNTER_SATURATION", "COUNTER_SIGNALS", "UNFAV_SIGNALS", "crc8_j1850", "frame_crc",
@@ -59,12 +61,9 @@ COUNTER_MODULO: int = 16
 """Rolling counters are 4 bits."""
 
 
-class Cylinder(enum.IntEnum):
-    """Cylinder / valve section index, also the order of sensor_sas."""
-
-    BOOM = 0
-    ARM = 1
-    STAND = 2
+CylinderIndex = enum.IntEnum("CylinderIndex", [(a.name.upper(), i) for i, a in enumerate(ACTUATORS)],
+                             module=__name__)
+CylinderIndex.__doc__ = "Cylinder / valve section index (gateway.actuators order), also the order of sensor_sas."
 
 
 class RejectReason(enum.IntEnum):
@@ -141,10 +140,10 @@ COUNTER_SIGNALS: tuple[str, ...] = (
 BUTTON_SIGNALS: tuple[str, ...] = tuple(f"Button{n}" for n in range(1, 13))
 """BJM1 button signal names in J1939 button order."""
 
-SENSOR_MESSAGES: tuple[str, ...] = ("CylBoomPosition", "CylArmPosition", "CylStandPosition")
-"""DBC message names indexed by Cylinder."""
-VALVE_MESSAGES: tuple[str, ...] = ("ValveBoomSetpoint", "ValveArmSetpoint", "ValveStandSetpoint")
-"""DBC message names indexed by Cylinder."""
+SENSOR_MESSAGES: tuple[str, ...] = actuators.SENSOR_MESSAGES
+"""DBC message names indexed by CylinderIndex."""
+VALVE_MESSAGES: tuple[str, ...] = actuators.VALVE_MESSAGES
+"""DBC message names indexed by CylinderIndex."""
 
 
 def _make_crc8_table(poly: int) -> tuple[int, ...]:
@@ -239,7 +238,7 @@ class JoystickFrame:
 class SensorFrame:
     """A decoded, checksum-valid cylinder position: rod extension in metres, status OK or DEGRADED, counter."""
 
-    cylinder: Cylinder
+    cylinder: CylinderIndex
     rod_m: float
     status: SensorStatus
     counter: int
@@ -249,7 +248,7 @@ class SensorFrame:
 class ValveFrame:
     """A decoded, checksum-valid valve setpoint (what the valve controller / simulator receives)."""
 
-    section: Cylinder
+    section: CylinderIndex
     spool_permille: int
     state: ValveState
     failsafe: bool
@@ -381,12 +380,12 @@ class GatewayDatabase:
         self,
         dbc_path: Path | str = DBC_PATH,
         joystick_sa: int = 0x13,
-        sensor_sas: Sequence[int] = (0x30, 0x31, 0x32),
+        sensor_sas: Sequence[int] = actuators.SENSOR_SAS,
         gateway_sa: int = 0x2A,
     ) -> None:
         self.joystick_sa = _check_sa("joystick_sa", joystick_sa)
-        if len(sensor_sas) != len(Cylinder):
-            raise ValueError(f"sensor_sas needs {len(Cylinder)} addresses, got {len(sensor_sas)}")
+        if len(sensor_sas) != len(CylinderIndex):
+            raise ValueError(f"sensor_sas needs {len(CylinderIndex)} addresses, got {len(sensor_sas)}")
         self.sensor_sas: tuple[int, ...] = tuple(_check_sa("sensor_sas", sa) for sa in sensor_sas)
         self.gateway_sa = _check_sa("gateway_sa", gateway_sa)
         self.db = cantools.database.load_file(str(dbc_path), strict=True)
@@ -406,7 +405,7 @@ class GatewayDatabase:
         """Arbitration id of every DBC message at the configured source addresses, by message name."""
         self._rod_scale_mm: tuple[float, ...] = tuple(
             self._by_name[name].message.get_signal_by_name("RodExtension").scale for name in SENSOR_MESSAGES)
-        """RodExtension scale (mm per bit) by Cylinder."""
+        """RodExtension scale (mm per bit) by CylinderIndex."""
 
     def _role(self, name: str) -> tuple[_Kind, int, int]:
         if name == "BJM1":
@@ -509,7 +508,7 @@ class GatewayDatabase:
         if bad is not None:
             return bad
         rod_m = self._rod_scale_mm[entry.index] * rod_raw * 1e-3
-        return SensorFrame(Cylinder(entry.index), rod_m, SensorStatus(status), int(raw["Counter"]))
+        return SensorFrame(CylinderIndex(entry.index), rod_m, SensorStatus(status), int(raw["Counter"]))
 
     def _decode_valve(self, entry: _Entry, raw: Mapping[str, int | float]) -> ValveFrame | Rejected:
         bad = self._out_of_range(entry, raw)
@@ -519,7 +518,7 @@ class GatewayDatabase:
         problem = _valve_inconsistency(spool, state, failsafe)
         if problem:
             return Rejected(RejectReason.INCONSISTENT, entry.message.name, problem)
-        return ValveFrame(Cylinder(entry.index), spool, state, failsafe, int(raw["Counter"]))
+        return ValveFrame(CylinderIndex(entry.index), spool, state, failsafe, int(raw["Counter"]))
 
     # ---- encode -------------------------------------------------------------------------------------------
 
@@ -537,7 +536,7 @@ class GatewayDatabase:
         self, section: int, spool_permille: float, state: ValveState, failsafe: bool, counter: int,
     ) -> Frame:
         """Valve setpoint frame; spool rounded to 1 ‰ in -1000..1000 and consistent with ``state`` and ``failsafe``."""
-        section = _check_int("section", int(section), 0, len(Cylinder) - 1)
+        section = _check_int("section", int(section), 0, len(CylinderIndex) - 1)
         if not isinstance(spool_permille, (int, float)) or not math.isfinite(spool_permille):
             raise ValueError(f"SpoolCommand = {spool_permille!r} is not a finite number")
         spool = round(spool_permille)
@@ -552,7 +551,7 @@ class GatewayDatabase:
 
     def encode_sensor(self, cylinder: int, rod_m: float | None, status: SensorStatus, counter: int) -> Frame:
         """Cylinder position frame (simulator side); ``rod_m`` None sends raw 0xFFFF (not available)."""
-        cylinder = _check_int("cylinder", int(cylinder), 0, len(Cylinder) - 1)
+        cylinder = _check_int("cylinder", int(cylinder), 0, len(CylinderIndex) - 1)
         entry = self._by_name[SENSOR_MESSAGES[cylinder]]
         sig = entry.message.get_signal_by_name("RodExtension")
         if rod_m is None:

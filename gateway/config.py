@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from .actuators import ACTUATORS
 from .coordinator import CoordinatorConfig
 from .errors import ConfigError, read_toml
 from .estimator import EstimatorConfig
@@ -55,10 +56,12 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class ButtonConfig:
-    """Which BJM1 button (1..12) does what."""
+    """Which BJM1 button (1..12) does what; the simulator's operators press the same ones."""
 
     enable: int = 1
+    """Dead-man: held pressed while moving."""
     mode_toggle: int = 2
+    """A press toggles coordinated / manual mode."""
     stand_extend: int = 3
     stand_retract: int = 4
 
@@ -84,10 +87,9 @@ class GatewayConfig:
         return self.speed_mode == "diverter"
 
     @property
-    def sensor_sas(self) -> tuple[int, int, int]:
-        """Sensor source addresses in cylinder order."""
-        a = self.addresses
-        return (a.boom_sensor_sa, a.arm_sensor_sa, a.stand_sensor_sa)
+    def sensor_sas(self) -> tuple[int, ...]:
+        """Sensor source addresses in cylinder order (gateway.actuators): addresses.NAME_sensor_sa."""
+        return tuple(getattr(self.addresses, f"{a.name}_sensor_sa") for a in ACTUATORS)
 
 
 def _convert(source: str, dotted: str, value: Any, kind: Any, default: Any) -> Any:
@@ -164,7 +166,7 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
 def _check(cfg: GatewayConfig) -> None:
     """Cross-field rules that a single value cannot express."""
     src = cfg.source
-    for name in ("joystick_sa", "boom_sensor_sa", "arm_sensor_sa", "stand_sensor_sa", "gateway_sa"):
+    for name in (f.name for f in dataclasses.fields(cfg.addresses)):
         sa = getattr(cfg.addresses, name)
         if not 0 <= sa <= 253:
             raise ConfigError(src, f"addresses.{name}", f"a J1939 source address is 0..253, got {sa}")

@@ -165,8 +165,7 @@ class Coordinator:
 
     def pump_capacity_l_min(self, diverter: bool) -> float:
         """Pump flow available to the three sections in the active speed mode."""
-        h = self.machine.hydraulics
-        return h.pump_flow_l_min + (h.diverter_flow_l_min if diverter else 0.0)
+        return self.machine.hydraulics.pump_capacity_l_min(diverter)
 
     def reach_cap(self, pose: Pose, vx: float, vy: float) -> tuple[float, float]:
         """Largest velocity components toward the reach limits that still stop at them (direction-aware)."""

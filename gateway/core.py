@@ -18,6 +18,7 @@ from typing import Iterable
 
 from . import coordinator as co
 from . import safety
+from .actuators import ACTUATORS
 from .codec import (
     ActiveMode, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected, RejectReason,
     SensorFrame, SpeedMode, ValveState,
@@ -49,8 +50,8 @@ _EVENT_OF_REJECT = {
     RejectReason.NOT_AVAILABLE: safety.EventKind.NOT_AVAILABLE,
     RejectReason.INCONSISTENT: safety.EventKind.OUT_OF_RANGE,
 }
-_SOURCE_OF_MESSAGE = {"BJM1": safety.Source.JOYSTICK, "CylBoomPosition": safety.Source.BOOM,
-                      "CylArmPosition": safety.Source.ARM, "CylStandPosition": safety.Source.STAND}
+_SOURCE_OF_MESSAGE = {"BJM1": safety.Source.JOYSTICK,
+                      **{a.sensor_message: src for a, src in zip(ACTUATORS, safety.CYLINDERS)}}
 
 
 @dataclass
@@ -114,12 +115,13 @@ class GatewayCore:
                                   gateway_sa=cfg.addresses.gateway_sa)
         self.coordinator = co.Coordinator(self.machine, cfg.coordination)
         self.counters = {r: 0 for r in RejectReason}
-        self.estimators = [CylinderEstimator(cfg.estimator) for _ in range(3)]
-        self.counter_checks = [CounterCheck() for _ in range(3)]
-        self.last_sensor: list[tuple[float, float] | None] = [None, None, None]
-        self.commanded_rods: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        n = len(ACTUATORS)
+        self.estimators = [CylinderEstimator(cfg.estimator) for _ in range(n)]
+        self.counter_checks = [CounterCheck() for _ in range(n)]
+        self.last_sensor: list[tuple[float, float] | None] = [None] * n
+        self.commanded_rods: tuple[float, ...] = (0.0,) * n
         self.response_timeout_s = RESPONSE_TIMEOUT_S
-        self.lagging_since: list[float | None] = [None, None, None]
+        self.lagging_since: list[float | None] = [None] * n
         self.supervisor = safety.SupervisorState()
         self.co_state = co.CoordinatorState()
         self.mode = ActiveMode.COORDINATED
@@ -288,22 +290,24 @@ class GatewayCore:
                 c.reset()
         if decision.toggle_mode:
             self.mode = ActiveMode.MANUAL if self.mode == ActiveMode.COORDINATED else ActiveMode.COORDINATED
-        moving = decision.motion_allowed and out is not None and finite
-        spools = self._clamp(pose, out.spool_permille) if moving else co.NEUTRAL  # type: ignore[union-attr]
-        self.co_state = new_co if moving else co.reset(self.co_state)
-        self.commanded_rods = tuple(out.rod_velocity_m_s) if (moving and out is not None) else (0.0, 0.0, 0.0)  # type: ignore[assignment]
+        # what goes to the valves: the coordinator's output where motion is allowed this cycle, else neutral
+        applied = out if decision.motion_allowed and finite else None
+        spools = self._clamp(pose, applied.spool_permille) if applied is not None else co.NEUTRAL
+        self.co_state = new_co if applied is not None else co.reset(self.co_state)
+        self.commanded_rods = tuple(applied.rod_velocity_m_s) if applied is not None else (0.0,) * len(ACTUATORS)
         state = decision.state
         if self.report is None or state != self.report.state or decision.active_faults != self.report.active_faults:
             faults = ", ".join(f"{f.name} (SPN {f.spn} FMI {f.fmi})" for f in sorted(decision.active_faults,
                                                                                     key=lambda f: f.spn))
             LOG.log(logging.WARNING if decision.active_faults else logging.INFO, "t=%.3f s state %s, faults: %s",
                     now_s, state.name, faults or "none")
-        flags = out.flags if (moving and out is not None) else 0
-        rec = int(out.recommendation) if (moving and out is not None) else int(decision.recommendation)
-        cap = out.speed_cap if (moving and out is not None) else 0.0
+        if applied is None:
+            cap, flags, rec, caps, cgd_v = 0.0, 0, int(decision.recommendation), {}, (0.0, 0.0)
+        else:
+            cap, flags, rec = applied.speed_cap, applied.flags, int(applied.recommendation)
+            caps, cgd_v = dict(applied.caps), applied.cgd_velocity_m_s
         self.report = CycleReport(now_s, state, self.mode, spools, pose, cap, flags, rec, decision.active_faults,
-                                  dict(out.caps) if (moving and out is not None) else {},
-                                  out.cgd_velocity_m_s if (moving and out is not None) else (0.0, 0.0))
+                                  caps, cgd_v)
         return self._transmit(now_s, decision, spools, state, pose, cap, flags, rec)
 
     def _clock_fault(self, now_s: float) -> list[Frame]:
@@ -311,7 +315,7 @@ class GatewayCore:
         inputs = safety.CycleInputs(now_s, command_finite=False)
         self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
         self.co_state = co.reset(self.co_state)
-        self.commanded_rods = (0.0, 0.0, 0.0)
+        self.commanded_rods = (0.0,) * len(ACTUATORS)
         state = decision.state
         self.report = CycleReport(now_s, state, self.mode, co.NEUTRAL, None, 0.0, 0, int(modes.Recommendation.FAULT),
                                   decision.active_faults, {}, (0.0, 0.0))
@@ -319,7 +323,7 @@ class GatewayCore:
 
     def neutral_frames(self) -> list[Frame]:
         """Valve frames commanding neutral with the fail-safe bit: what the gateway sends when it stops."""
-        frames = [self.db.encode_valve(i, 0, ValveState.BLOCK, True, self.valve_counter) for i in range(3)]
+        frames = [self.db.encode_valve(i, 0, ValveState.BLOCK, True, self.valve_counter) for i in range(len(ACTUATORS))]
         self.valve_counter = (self.valve_counter + 1) % 16
         return frames
 

@@ -207,3 +207,55 @@ def reassemble_bam(frames: Sequence[Frame]) -> tuple[int, bytes]:
             raise ValueError(f"packet {seq} is not TP.DT number {seq}")
         body += frame.data[1:]
     return pgn, bytes(body[:size])
+
+
+@dataclass(frozen=True)
+class Dm1Message:
+    """One DM1 as a receiver has it: a single frame, or a BAM reassembled at its last packet."""
+
+    t_s: float
+    """When it was complete: its frame, or the BAM's last TP.DT."""
+    started_s: float
+    """Its frame, or the BAM's TP.CM."""
+    lamps: Lamps
+    dtcs: tuple[Dtc, ...]
+    via_bam: bool
+
+    @property
+    def codes(self) -> set[tuple[int, int]]:
+        """The active (SPN, FMI) pairs."""
+        return {(d.spn, d.fmi) for d in self.dtcs}
+
+
+def read_dm1s(frames: Iterable[tuple[float, Frame]], sa: int | None) -> list[Dm1Message]:
+    """Every complete DM1 from source address sa (None: a sequence of one sender's frames) in a timed frame
+    sequence, in order.
+
+    A BAM interrupted by a new TP.CM (a sender restarts it when the DM1 changes), or whose packets do not
+    reassemble (one lost or out of order), is not a DM1 received.
+    """
+    out: list[Dm1Message] = []
+    bam: list[Frame] | None = None
+    bam_t = 0.0
+    for t, f in frames:
+        jid = parse_id(f.arbitration_id)
+        if sa is not None and jid.sa != sa:
+            continue
+        if jid.pgn == PGN_DM1:
+            lamps, dtcs = parse_dm1(f.data)
+            out.append(Dm1Message(t, t, lamps, tuple(dtcs), False))
+        elif jid.pgn == PGN_TP_CM and len(f.data) == 8 and f.data[0] == TP_CM_BAM:
+            bam = [f] if int.from_bytes(f.data[5:8], "little") == PGN_DM1 else None
+            bam_t = t
+        elif jid.pgn == PGN_TP_DT and bam is not None:
+            bam.append(f)
+            if len(bam) == bam[0].data[3] + 1:
+                try:
+                    _, payload = reassemble_bam(bam)
+                except ValueError:
+                    bam = None
+                    continue
+                lamps, dtcs = parse_dm1(payload)
+                out.append(Dm1Message(t, bam_t, lamps, tuple(dtcs), True))
+                bam = None
+    return out

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 from enum import Enum, IntEnum
 from typing import Mapping
 
+from gateway.actuators import ACTUATORS
 from gateway.estimator import EstimatorConfig
 from gateway.j1939 import Lamps
 from gateway.kinematics.modes import Recommendation
@@ -33,16 +34,11 @@ class State(IntEnum):
     FAULT = 4
 
 
-class Source(IntEnum):
-    """Message sources the gateway receives and checks."""
+Source = IntEnum("Source", [("JOYSTICK", 0), *((a.name.upper(), i + 1) for i, a in enumerate(ACTUATORS))],
+                 module=__name__)
+Source.__doc__ = "Message sources the gateway receives and checks: the joystick, then each actuator's sensor."
 
-    JOYSTICK = 0
-    BOOM = 1
-    ARM = 2
-    STAND = 3
-
-
-CYLINDERS: tuple[Source, Source, Source] = (Source.BOOM, Source.ARM, Source.STAND)
+CYLINDERS: tuple[Source, ...] = tuple(Source[a.name.upper()] for a in ACTUATORS)
 """Order of CycleInputs.sensors."""
 
 
@@ -75,46 +71,74 @@ class FaultKind(Enum):
     CONFIG = "config"
 
 
-class Fault(Enum):
-    """Fault with its J1939 DTC: SPN = 520200 + 10·class + source (0 joystick, 1 boom, 2 arm, 3 stand)."""
+@dataclass(frozen=True)
+class FaultClass:
+    """One row of the fault table: a failure class, its DTC numbering and texts, for the joystick and/or each
+    actuator's sensor (None: the class does not exist for it)."""
 
-    JOYSTICK_TIMEOUT = (520200, 9, FaultKind.TIMEOUT, Source.JOYSTICK, "Joystick message not received")
-    SENSOR_TIMEOUT_BOOM = (520201, 9, FaultKind.TIMEOUT, Source.BOOM, "Boom rod sensor: no accepted measurement")
-    SENSOR_TIMEOUT_ARM = (520202, 9, FaultKind.TIMEOUT, Source.ARM, "Arm rod sensor: no accepted measurement")
-    SENSOR_TIMEOUT_STAND = (520203, 9, FaultKind.TIMEOUT, Source.STAND, "Stand rod sensor: no accepted measurement")
-    CHECKSUM_JOYSTICK = (520210, 2, FaultKind.CHECKSUM, Source.JOYSTICK, "Joystick message checksum errors")
-    CHECKSUM_BOOM = (520211, 2, FaultKind.CHECKSUM, Source.BOOM, "Boom sensor message checksum errors")
-    CHECKSUM_ARM = (520212, 2, FaultKind.CHECKSUM, Source.ARM, "Arm sensor message checksum errors")
-    CHECKSUM_STAND = (520213, 2, FaultKind.CHECKSUM, Source.STAND, "Stand sensor message checksum errors")
-    COUNTER_JOYSTICK = (520220, 9, FaultKind.COUNTER, Source.JOYSTICK, "Joystick message counter repeated or skipped")
-    COUNTER_BOOM = (520221, 9, FaultKind.COUNTER, Source.BOOM, "Boom sensor message counter repeated or skipped")
-    COUNTER_ARM = (520222, 9, FaultKind.COUNTER, Source.ARM, "Arm sensor message counter repeated or skipped")
-    COUNTER_STAND = (520223, 9, FaultKind.COUNTER, Source.STAND, "Stand sensor message counter repeated or skipped")
-    WRONG_LENGTH_JOYSTICK = (520230, 2, FaultKind.WRONG_LENGTH, Source.JOYSTICK, "Joystick message with wrong length")
-    WRONG_LENGTH_BOOM = (520231, 2, FaultKind.WRONG_LENGTH, Source.BOOM, "Boom sensor message with wrong length")
-    WRONG_LENGTH_ARM = (520232, 2, FaultKind.WRONG_LENGTH, Source.ARM, "Arm sensor message with wrong length")
-    WRONG_LENGTH_STAND = (520233, 2, FaultKind.WRONG_LENGTH, Source.STAND, "Stand sensor message with wrong length")
-    OUT_OF_RANGE_JOYSTICK = (520240, 2, FaultKind.OUT_OF_RANGE, Source.JOYSTICK, "Joystick signal outside its valid range")
-    OUT_OF_RANGE_BOOM = (520241, 2, FaultKind.OUT_OF_RANGE, Source.BOOM, "Boom sensor signal outside its valid range")
-    OUT_OF_RANGE_ARM = (520242, 2, FaultKind.OUT_OF_RANGE, Source.ARM, "Arm sensor signal outside its valid range")
-    OUT_OF_RANGE_STAND = (520243, 2, FaultKind.OUT_OF_RANGE, Source.STAND, "Stand sensor signal outside its valid range")
-    JOYSTICK_NOT_AVAILABLE = (520250, 31, FaultKind.NOT_AVAILABLE, Source.JOYSTICK, "Joystick reports position not available (1023)")
-    SENSOR_NOT_AVAILABLE_BOOM = (520251, 31, FaultKind.NOT_AVAILABLE, Source.BOOM, "Boom sensor reports not available")
-    SENSOR_NOT_AVAILABLE_ARM = (520252, 31, FaultKind.NOT_AVAILABLE, Source.ARM, "Arm sensor reports not available")
-    SENSOR_NOT_AVAILABLE_STAND = (520253, 31, FaultKind.NOT_AVAILABLE, Source.STAND, "Stand sensor reports not available")
-    JOYSTICK_ERROR = (520260, 19, FaultKind.DEVICE_ERROR, Source.JOYSTICK, "Joystick reports an error (1022 or status error)")
-    SENSOR_INNOVATION_BOOM = (520271, 2, FaultKind.INNOVATION, Source.BOOM, "Boom rod reading inconsistent with its motion")
-    SENSOR_INNOVATION_ARM = (520272, 2, FaultKind.INNOVATION, Source.ARM, "Arm rod reading inconsistent with its motion")
-    SENSOR_INNOVATION_STAND = (520273, 2, FaultKind.INNOVATION, Source.STAND, "Stand rod reading inconsistent with its motion")
-    ROD_OUT_OF_STROKE_BOOM = (520281, 13, FaultKind.OUT_OF_STROKE, Source.BOOM, "Boom rod position outside the cylinder stroke")
-    ROD_OUT_OF_STROKE_ARM = (520282, 13, FaultKind.OUT_OF_STROKE, Source.ARM, "Arm rod position outside the cylinder stroke")
-    ROD_OUT_OF_STROKE_STAND = (520283, 13, FaultKind.OUT_OF_STROKE, Source.STAND, "Stand rod position outside the cylinder stroke")
-    NOT_RESPONDING_BOOM = (520291, 7, FaultKind.NOT_RESPONDING, Source.BOOM, "Boom cylinder does not follow its valve command")
-    NOT_RESPONDING_ARM = (520292, 7, FaultKind.NOT_RESPONDING, Source.ARM, "Arm cylinder does not follow its valve command")
-    NOT_RESPONDING_STAND = (520293, 7, FaultKind.NOT_RESPONDING, Source.STAND, "Stand cylinder does not follow its valve command")
-    NOT_FINITE = (520300, 2, FaultKind.NOT_FINITE, None, "NaN or infinity in inputs or computed commands")
-    COMPUTE = (520301, 14, FaultKind.COMPUTE, None, "Coordinator exception or kinematic singularity")
-    CONFIG = (520302, 13, FaultKind.CONFIG, None, "Invalid configuration or limits")
+    kind: FaultKind
+    spn_base: int
+    """SPN of the class: + 0 for the joystick, + 1.. for the actuators in gateway.actuators order."""
+    fmi: int
+    joystick: tuple[str, str] | None
+    """(member name, text) for the joystick."""
+    sensor: tuple[str, str] | None
+    """(member name, text) templates for an actuator: {NAME} upper-case name, {Title} its title."""
+
+
+FAULT_CLASSES: tuple[FaultClass, ...] = (
+    FaultClass(FaultKind.TIMEOUT, 520200, 9, ("JOYSTICK_TIMEOUT", "Joystick message not received"),
+               ("SENSOR_TIMEOUT_{NAME}", "{Title} rod sensor: no accepted measurement")),
+    FaultClass(FaultKind.CHECKSUM, 520210, 2, ("CHECKSUM_JOYSTICK", "Joystick message checksum errors"),
+               ("CHECKSUM_{NAME}", "{Title} sensor message checksum errors")),
+    FaultClass(FaultKind.COUNTER, 520220, 9, ("COUNTER_JOYSTICK", "Joystick message counter repeated or skipped"),
+               ("COUNTER_{NAME}", "{Title} sensor message counter repeated or skipped")),
+    FaultClass(FaultKind.WRONG_LENGTH, 520230, 2, ("WRONG_LENGTH_JOYSTICK", "Joystick message with wrong length"),
+               ("WRONG_LENGTH_{NAME}", "{Title} sensor message with wrong length")),
+    FaultClass(FaultKind.OUT_OF_RANGE, 520240, 2,
+               ("OUT_OF_RANGE_JOYSTICK", "Joystick signal outside its valid range"),
+               ("OUT_OF_RANGE_{NAME}", "{Title} sensor signal outside its valid range")),
+    FaultClass(FaultKind.NOT_AVAILABLE, 520250, 31,
+               ("JOYSTICK_NOT_AVAILABLE", "Joystick reports position not available (1023)"),
+               ("SENSOR_NOT_AVAILABLE_{NAME}", "{Title} sensor reports not available")),
+    FaultClass(FaultKind.DEVICE_ERROR, 520260, 19,
+               ("JOYSTICK_ERROR", "Joystick reports an error (1022 or status error)"), None),
+    FaultClass(FaultKind.INNOVATION, 520270, 2, None,
+               ("SENSOR_INNOVATION_{NAME}", "{Title} rod reading inconsistent with its motion")),
+    FaultClass(FaultKind.OUT_OF_STROKE, 520280, 13, None,
+               ("ROD_OUT_OF_STROKE_{NAME}", "{Title} rod position outside the cylinder stroke")),
+    FaultClass(FaultKind.NOT_RESPONDING, 520290, 7, None,
+               ("NOT_RESPONDING_{NAME}", "{Title} cylinder does not follow its valve command")),
+)
+"""Faults of a message source: SPN = 520200 + 10·class + source (0 joystick, 1.. the actuators)."""
+
+MACHINE_FAULTS: tuple[tuple[str, int, int, FaultKind, str], ...] = (
+    ("NOT_FINITE", 520300, 2, FaultKind.NOT_FINITE, "NaN or infinity in inputs or computed commands"),
+    ("COMPUTE", 520301, 14, FaultKind.COMPUTE, "Coordinator exception or kinematic singularity"),
+    ("CONFIG", 520302, 13, FaultKind.CONFIG, "Invalid configuration or limits"),
+)
+"""Faults of the gateway itself (no source): name, SPN, FMI, class, text."""
+
+
+def _fault_members() -> list[tuple[str, tuple[int, int, FaultKind, Source | None, str]]]:
+    """(name, value) of every Fault, class by class: the joystick's, then each actuator's; then the machine's."""
+    if len(ACTUATORS) > 9:
+        raise ValueError(f"{len(ACTUATORS)} actuators: the DTC numbering (10 SPNs a class) has room for 9")
+    members: list[tuple[str, tuple[int, int, FaultKind, Source | None, str]]] = []
+    for c in FAULT_CLASSES:
+        if c.joystick is not None:
+            members.append((c.joystick[0], (c.spn_base, c.fmi, c.kind, Source.JOYSTICK, c.joystick[1])))
+        if c.sensor is not None:
+            for source, a in zip(CYLINDERS, ACTUATORS):
+                fill = {"NAME": a.name.upper(), "Title": a.title}
+                members.append((c.sensor[0].format(**fill),
+                                (c.spn_base + int(source), c.fmi, c.kind, source, c.sensor[1].format(**fill))))
+    members += [(name, (spn, fmi, kind, None, text)) for name, spn, fmi, kind, text in MACHINE_FAULTS]
+    return members
+
+
+class _FaultBase(Enum):
+    """A fault with its J1939 DTC (spn, fmi), its class and source, and the text docs/faults.md gives it."""
 
     def __init__(self, spn: int, fmi: int, kind: FaultKind, source: Source | None, text: str) -> None:
         self.spn = spn
@@ -122,6 +146,11 @@ class Fault(Enum):
         self.kind = kind
         self.source = source
         self.text = text
+
+
+Fault = _FaultBase("Fault", _fault_members(), module=__name__)  # type: ignore[call-overload]
+Fault.__doc__ = ("Fault with its J1939 DTC, generated from FAULT_CLASSES x the sources and MACHINE_FAULTS: "
+                 "SPN = 520200 + 10·class + source (0 joystick, 1.. the actuators).")
 
 
 _FAULT_BY_KIND_SOURCE: dict[tuple[FaultKind, Source | None], Fault] = {(f.kind, f.source): f for f in Fault}

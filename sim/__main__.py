@@ -63,6 +63,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive(float, "--duration"), default=40.0, help="run time in s (40)")
     p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KIND:TARGET:T0:T1[:k=v,..]",
                    help="inject a fault, e.g. drop:boom:5:5.5, delay:joystick:3:4:delay_s=0.08 (repeatable)")
+    p.add_argument("--fault-from", metavar="PHASE", default=None,
+                   help="fault times count from when the operator enters this phase (e.g. forward), not from the "
+                        "start; no fault before it")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed (0)")
     p.add_argument("--start-reach", type=_positive(float, "--start-reach"), default=3.8,
                    help="initial CGD reach on the approach line, m (3.8)")
@@ -86,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     db = GatewayDatabase()
     try:
         node = build_node(args.scenario, start_reach_m=args.start_reach, faults=args.fault, seed=args.seed,
-                          nominal_valves=args.nominal_valves, db=db, trace_period_s=0.01)
+                          nominal_valves=args.nominal_valves, db=db, trace_period_s=0.01,
+                          fault_clock_phase=args.fault_from)
     except ValueError as exc:
         print(f"python -m sim: error: {exc}", file=sys.stderr)
         return 2

@@ -25,6 +25,7 @@ import random
 from dataclasses import dataclass, field
 from typing import Mapping
 
+from gateway import actuators
 from gateway.codec import COUNTER_MODULO, Frame, GatewayDatabase, JoystickFrame, frame_crc
 from gateway.j1939 import parse_id
 from gateway.kinematics.geometry import Machine
@@ -32,7 +33,7 @@ from gateway.kinematics.geometry import Machine
 from .sensors import ROD_MAX_M
 
 
-class FaultKind(str, enum.Enum):
+class InjectionKind(str, enum.Enum):
     """What a fault does to the frames of its target."""
 
     DROP = "drop"
@@ -48,19 +49,19 @@ class FaultKind(str, enum.Enum):
 
 TIME_EPS_S = 1e-9
 """A delayed frame is due when now is within this of its time (float sums like 0.1 + 0.05)."""
-SENSOR_TARGETS: tuple[str, str, str] = ("boom", "arm", "stand")
+SENSOR_TARGETS: tuple[str, ...] = actuators.NAMES
 TARGETS: tuple[str, ...] = ("joystick", *SENSOR_TARGETS, "sensors")
-SENSOR_ONLY = frozenset({FaultKind.FREEZE, FaultKind.NOISE, FaultKind.COUNTER_REPEAT, FaultKind.COUNTER_SKIP})
-PARAMS: Mapping[FaultKind, frozenset[str]] = {
-    FaultKind.DROP: frozenset(),
-    FaultKind.DELAY: frozenset({"delay_s"}),
-    FaultKind.FREEZE: frozenset(),
-    FaultKind.NOISE: frozenset({"std_m", "seed"}),
-    FaultKind.BAD_CRC: frozenset({"byte"}),
-    FaultKind.OUT_OF_RANGE: frozenset({"raw", "axis", "rod_m"}),
-    FaultKind.WRONG_LENGTH: frozenset({"length"}),
-    FaultKind.COUNTER_REPEAT: frozenset(),
-    FaultKind.COUNTER_SKIP: frozenset({"skip"}),
+SENSOR_ONLY = frozenset({InjectionKind.FREEZE, InjectionKind.NOISE, InjectionKind.COUNTER_REPEAT, InjectionKind.COUNTER_SKIP})
+PARAMS: Mapping[InjectionKind, frozenset[str]] = {
+    InjectionKind.DROP: frozenset(),
+    InjectionKind.DELAY: frozenset({"delay_s"}),
+    InjectionKind.FREEZE: frozenset(),
+    InjectionKind.NOISE: frozenset({"std_m", "seed"}),
+    InjectionKind.BAD_CRC: frozenset({"byte"}),
+    InjectionKind.OUT_OF_RANGE: frozenset({"raw", "axis", "rod_m"}),
+    InjectionKind.WRONG_LENGTH: frozenset({"length"}),
+    InjectionKind.COUNTER_REPEAT: frozenset(),
+    InjectionKind.COUNTER_SKIP: frozenset({"skip"}),
 }
 SENSOR_MESSAGE = {"boom": "CylBoomPosition", "arm": "CylArmPosition", "stand": "CylStandPosition"}
 
@@ -69,14 +70,14 @@ SENSOR_MESSAGE = {"boom": "CylBoomPosition", "arm": "CylArmPosition", "stand": "
 class FaultSpec:
     """One scheduled fault: kind, target, window [t_start_s, t_end_s) and its params."""
 
-    kind: FaultKind
+    kind: InjectionKind
     target: str
     t_start_s: float
     t_end_s: float
     params: Mapping[str, float | str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "kind", FaultKind(self.kind))
+        object.__setattr__(self, "kind", InjectionKind(self.kind))
         if self.target not in TARGETS:
             raise ValueError(f"fault target {self.target!r}: expected one of {', '.join(TARGETS)}")
         if self.kind in SENSOR_ONLY and self.target == "joystick":
@@ -104,7 +105,7 @@ def parse_fault(text: str) -> FaultSpec:
     if len(parts) not in (4, 5):
         raise ValueError(f"fault {text!r}: expected KIND:TARGET:T0:T1[:k=v,...]")
     kind_s, target, t0_s, t1_s = parts[:4]
-    kinds = [k.value for k in FaultKind]
+    kinds = [k.value for k in InjectionKind]
     if kind_s not in kinds:
         raise ValueError(f"fault {text!r}: kind {kind_s!r} is not one of {', '.join(kinds)}")
     try:
@@ -121,7 +122,7 @@ def parse_fault(text: str) -> FaultSpec:
                 params[key] = float(value) if key != "axis" else value
             except ValueError:
                 raise ValueError(f"fault {text!r}: param {key} = {value!r} is not a number") from None
-    return FaultSpec(FaultKind(kind_s), target, t0, t1, params)
+    return FaultSpec(InjectionKind(kind_s), target, t0, t1, params)
 
 
 @dataclass(frozen=True)
@@ -180,10 +181,10 @@ class FaultInjector:
                     continue
                 changed_by.append(i)
                 kind = spec.kind
-                if kind is FaultKind.DROP:
+                if kind is InjectionKind.DROP:
                     fate = "drop"
                     break
-                if kind is FaultKind.DELAY:
+                if kind is InjectionKind.DELAY:
                     release_s = now_s + float(spec.params.get("delay_s", 0.05))
                     delayed.append((release_s, Frame(frame.arbitration_id, bytes(data))))
                     fate = "delayed"
@@ -197,8 +198,8 @@ class FaultInjector:
             if fate == "send":
                 out.append(Frame(frame.arbitration_id, bytes(data)))
         for i, spec in enumerate(self.faults):
-            if not spec.active(now_s) and spec.kind in (FaultKind.FREEZE, FaultKind.COUNTER_REPEAT,
-                                                        FaultKind.COUNTER_SKIP):
+            if not spec.active(now_s) and spec.kind in (InjectionKind.FREEZE, InjectionKind.COUNTER_REPEAT,
+                                                        InjectionKind.COUNTER_SKIP):
                 for key in [k for k in held if k[0] == i]:
                     del held[key]
         return InjectorState(tuple(delayed), held, tuple(affected), draws), out
@@ -207,35 +208,35 @@ class FaultInjector:
                 held: dict[tuple[int, int], int], draws: int) -> tuple[bytearray, int]:
         """Sensor faults: change the content (re-sealing the CRC) or break the frame on purpose."""
         kind = spec.kind
-        if kind is FaultKind.BAD_CRC:
+        if kind is InjectionKind.BAD_CRC:
             b = int(spec.params.get("byte", 7))
             if 0 <= b < len(data):
                 data[b] ^= 0xFF
             return data, draws
-        if kind is FaultKind.WRONG_LENGTH:
+        if kind is InjectionKind.WRONG_LENGTH:
             return data[:int(spec.params.get("length", 7))], draws
         if len(data) != 8:
             return data, draws
-        if kind is FaultKind.FREEZE:
+        if kind is InjectionKind.FREEZE:
             held.setdefault(key, _rod_raw(data))
             _set_rod_raw(data, held[key])
-        elif kind is FaultKind.NOISE:
+        elif kind is InjectionKind.NOISE:
             rng = random.Random(int(spec.params.get("seed", 0)) * 1_000_003 + draws)
             draws += 1
             step_m = self._rod_scale_m(target)
             noise = round(rng.gauss(0.0, float(spec.params.get("std_m", 0.005))) / step_m)
             _set_rod_raw(data, min(max(_rod_raw(data) + noise, 0), round(ROD_MAX_M / step_m)))
-        elif kind is FaultKind.OUT_OF_RANGE:
+        elif kind is InjectionKind.OUT_OF_RANGE:
             if "raw" in spec.params:
                 raw = int(spec.params["raw"])
             else:
                 stroke = self.machine.cylinders[SENSOR_TARGETS.index(target)].stroke_m
                 raw = round(float(spec.params.get("rod_m", stroke + 0.05)) / self._rod_scale_m(target))
             _set_rod_raw(data, raw)
-        elif kind is FaultKind.COUNTER_REPEAT:
+        elif kind is InjectionKind.COUNTER_REPEAT:
             held.setdefault(key, data[6] & 0x0F)
             data[6] = (data[6] & 0xF0) | held[key]
-        elif kind is FaultKind.COUNTER_SKIP:
+        elif kind is InjectionKind.COUNTER_SKIP:
             n = held.get(key, 0) + 1
             held[key] = n
             data[6] = (data[6] & 0xF0) | ((data[6] & 0x0F) + n * int(spec.params.get("skip", 1))) % COUNTER_MODULO
@@ -249,12 +250,12 @@ class FaultInjector:
 
     def _joystick(self, spec: FaultSpec, data: bytearray) -> bytearray:
         """Joystick faults that change content: bad byte, truncation, raw position override."""
-        if spec.kind is FaultKind.BAD_CRC:
+        if spec.kind is InjectionKind.BAD_CRC:
             b = int(spec.params.get("byte", 7))
             if 0 <= b < len(data):
                 data[b] ^= 0xFF
             return data
-        if spec.kind is FaultKind.WRONG_LENGTH:
+        if spec.kind is InjectionKind.WRONG_LENGTH:
             return data[:int(spec.params.get("length", 7))]
         decoded = self.db.decode(self.db.ids["BJM1"], bytes(data)) if len(data) == 8 else None
         if not isinstance(decoded, JoystickFrame):

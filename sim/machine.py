@@ -62,7 +62,7 @@ class SimMachine:
 
 
 @dataclass(frozen=True)
-class Pose:
+class MachinePose:
     """Where the machine is: CGD point A, its attitude, the elbow B, and the absolute link angles."""
 
     cgd_x_m: float
@@ -114,13 +114,13 @@ def step(state: SimMachine, dt_s: float, spool_permille: Triple,
     return replace(state, extension_m=tuple(ext), velocity_m_s=tuple(vel), flow_l_min=flows, pump_scale=scale)
 
 
-def pose(state: SimMachine) -> Pose:
-    """Pose from the rods through the kinematic layer: lengths -> joint angles -> forward map."""
+def pose(state: SimMachine) -> MachinePose:
+    """The true pose from the rods through the kinematic layer: lengths -> joint angles -> forward map."""
     machine = state.params.machine
     lengths = tuple(c.retracted_m + x for c, x in zip(machine.cylinders, state.extension_m))
     theta1, theta2, cgd_rad, valid = joint_angles_from_lengths(machine, lengths)
     bx, by, ax, ay = forward(machine, theta1, theta2)
-    return Pose(float(ax), float(ay), float(cgd_rad), float(bx), float(by), float(theta1), float(theta2),
+    return MachinePose(float(ax), float(ay), float(cgd_rad), float(bx), float(by), float(theta1), float(theta2),
                 bool(valid))
 
 

@@ -49,6 +49,9 @@ class NodeConfig:
     setpoint_timeout_s: float = valves.SETPOINT_TIMEOUT_S
     check_counter: bool = False
     sensor: SensorConfig = SensorConfig()
+    fault_clock_phase: str | None = None
+    """Fault times count from when the operator entered this phase (None: from the node's start); before it, no
+    fault is active. A real-time bench whose gateway was slow to come up still gets its fault mid-motion."""
 
 
 @dataclass
@@ -139,7 +142,7 @@ class SimNode:
         self._next_trace_s = 0.0
 
     @property
-    def pose(self) -> mach.Pose:
+    def pose(self) -> mach.MachinePose:
         """Where the machine is now."""
         return mach.pose(self.machine)
 
@@ -175,13 +178,21 @@ class SimNode:
             out.append(self.db.encode_joystick(self.command.x, self.command.y, buttons=dict(self.command.buttons)))
             self.stats.joystick_ticks += 1
             self._joystick_tick = self._next_tick(self._joystick_tick, cfg.joystick_period_s, now_s)
-        self.injector_state, out = self.injector.apply(self.injector_state, now_s, out)
+        self.injector_state, out = self.injector.apply(self.injector_state, self._fault_clock_s(now_s), out)
         self.stats.frames_sent += len(out)
         self.stats.steps += 1
         if now_s >= self._next_trace_s:
             self._record(now_s)
             self._next_trace_s = now_s + cfg.trace_period_s
         return out
+
+    def _fault_clock_s(self, now_s: float) -> float:
+        """The time the fault specs are read on: node time, or time since the fault clock's phase began."""
+        phase = self.config.fault_clock_phase
+        if phase is None:
+            return now_s
+        began = mark_time(self.operator_state, phase)
+        return -math.inf if began is None else round(now_s - began, 9)  # 0.6 - 0.5 is not 0.1 in floats
 
     def _is_status(self, arbitration_id: int) -> bool:
         return (arbitration_id & 0x1FFFFF00) == (self.db.ids[STATUS_MESSAGE] & 0x1FFFFF00)

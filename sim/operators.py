@@ -15,23 +15,12 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Protocol
 
 from gateway.codec import ActiveMode
+from gateway.config import ButtonConfig
 from gateway.kinematics.cylinders import lever_arms_m
 from gateway.kinematics.geometry import Machine
 from gateway.safety import State
 
-from .machine import Pose
-
-
-@dataclass(frozen=True)
-class ButtonMap:
-    """Which BJM1 button does what (J1939 numbering 1..12)."""
-
-    enable: int = 1
-    """Dead-man: held pressed while moving."""
-    mode_toggle: int = 2
-    """A press toggles coordinated / manual mode."""
-    stand_extend: int = 3
-    stand_retract: int = 4
+from .machine import MachinePose
 
 
 @dataclass(frozen=True)
@@ -81,7 +70,7 @@ class Operator(Protocol):
 
     def start(self) -> OperatorState: ...
 
-    def step(self, state: OperatorState, t_s: float, pose: Pose,
+    def step(self, state: OperatorState, t_s: float, pose: MachinePose,
              gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]: ...
 
 
@@ -103,7 +92,7 @@ def mark_time(state: OperatorState, name: str) -> float | None:
     return None
 
 
-def _track_stop(state: OperatorState, t_s: float, pose: Pose, distance_m: float) -> OperatorState:
+def _track_stop(state: OperatorState, t_s: float, pose: MachinePose, distance_m: float) -> OperatorState:
     """Move the stop detector's anchor whenever the CGD has moved more than distance_m from it."""
     a = state.anchor
     if a is None or math.hypot(pose.cgd_x_m - a[1], pose.cgd_y_m - a[2]) > distance_m:
@@ -134,7 +123,7 @@ class IdleOperator:
     def start(self) -> OperatorState:
         return OperatorState("idle", (("idle", 0.0),))
 
-    def step(self, state: OperatorState, t_s: float, pose: Pose,
+    def step(self, state: OperatorState, t_s: float, pose: MachinePose,
              gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
         return replace(state, last_t_s=t_s), JoystickCommand()
 
@@ -165,12 +154,12 @@ class ApproachOperator:
     back_timeout_s: float = 40.0
     neutral_timeout_s: float = 5.0
     """Press enable after this long at neutral even if the gateway never shows READY."""
-    buttons: ButtonMap = ButtonMap()
+    buttons: ButtonConfig = ButtonConfig()
 
     def start(self) -> OperatorState:
         return OperatorState("neutral", (("neutral", 0.0),))
 
-    def step(self, state: OperatorState, t_s: float, pose: Pose,
+    def step(self, state: OperatorState, t_s: float, pose: MachinePose,
              gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
         s = _track_stop(replace(state, last_t_s=t_s), t_s, pose, self.stop_distance_m)
         in_phase = t_s - s.phase_start_s
@@ -210,7 +199,7 @@ class ApproachOperator:
         return s, JoystickCommand(0.0, y, enable)
 
 
-def cgd_per_rod(machine: Machine, pose: Pose) -> tuple[tuple[float, float], tuple[float, float], float]:
+def cgd_per_rod(machine: Machine, pose: MachinePose) -> tuple[tuple[float, float], tuple[float, float], float]:
     """CGD motion per metre of rod, each cylinder alone: (dx, dy) for boom and arm, d(attitude) for the stand.
 
     From the lever arms dL/dq of the kinematic layer: the boom rotates A about O1, the arm A about B, the
@@ -268,14 +257,14 @@ class ManualLeverOperator:
     hold_s: float = 0.5
     mode_tries: int = 3
     work_timeout_s: float = 120.0
-    buttons: ButtonMap = ButtonMap()
+    buttons: ButtonConfig = ButtonConfig()
 
     def start(self) -> OperatorState:
         return OperatorState("neutral", (("neutral", 0.0),),
                              extra={"history": (), "lever": (0.0, 0.0), "burst": False, "stand": 0, "tries": 0})
 
-    def _observed(self, history: tuple[tuple[float, Pose], ...], t_s: float, pose: Pose
-                  ) -> tuple[tuple[tuple[float, Pose], ...], Pose]:
+    def _observed(self, history: tuple[tuple[float, MachinePose], ...], t_s: float, pose: MachinePose
+                  ) -> tuple[tuple[tuple[float, MachinePose], ...], MachinePose]:
         """Remember pose, forget what is older than needed, return the one the person reacts to now."""
         history = history + ((t_s, pose),)
         cutoff = t_s - self.reaction_s
@@ -283,7 +272,7 @@ class ManualLeverOperator:
             history = history[1:]
         return history, history[0][1]
 
-    def step(self, state: OperatorState, t_s: float, pose: Pose,
+    def step(self, state: OperatorState, t_s: float, pose: MachinePose,
              gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
         dt_s = 0.0 if state.last_t_s is None else max(t_s - state.last_t_s, 0.0)
         s = replace(state, last_t_s=t_s)
@@ -333,7 +322,7 @@ class ManualLeverOperator:
             pressed[b.stand_retract] = 1
         return replace(s, extra=extra), JoystickCommand(arm, boom, pressed)
 
-    def _levers(self, seen: Pose, extra: dict[str, Any]) -> tuple[float, float, int, bool]:
+    def _levers(self, seen: MachinePose, extra: dict[str, Any]) -> tuple[float, float, int, bool]:
         """Lever targets (arm = X, boom = Y), stand button (+1 extend, -1 retract) and whether a boom burst runs."""
         height = self.height_m if self.height_m is not None else extra["height"]
         boom_j, arm_j, stand_j = cgd_per_rod(self.machine, seen)
@@ -361,7 +350,7 @@ class Scripted:
         self.operator = operator
         self.state = operator.start()
 
-    def command(self, t_s: float, pose: Pose, gateway: GatewayView | None = None) -> JoystickCommand:
+    def command(self, t_s: float, pose: MachinePose, gateway: GatewayView | None = None) -> JoystickCommand:
         """Advance the operator to t_s and return what the joystick shows."""
         self.state, cmd = self.operator.step(self.state, t_s, pose, gateway)
         return cmd
@@ -372,7 +361,7 @@ class Scripted:
         return self.state.phase
 
 
-def manual_spools(cmd: JoystickCommand, buttons: ButtonMap = ButtonMap(),
+def manual_spools(cmd: JoystickCommand, buttons: ButtonConfig = ButtonConfig(),
                   stand_spool_permille: float = 600.0) -> tuple[float, float, float]:
     """Open-loop stand-in for the gateway's manual mode: spool = lever x 1000 (boom = Y, arm = X), stand buttons."""
     stand = stand_spool_permille * (int(cmd.pressed(buttons.stand_extend)) - int(cmd.pressed(buttons.stand_retract)))

@@ -28,20 +28,20 @@ def scenario_operator(scenario: str, machine: Machine, start_reach_m: float) -> 
 
 def pump_capacity_l_min(scenario: str, machine: Machine) -> float:
     """Standard pump, or pump plus diverter for the diverter scenario."""
-    h = machine.hydraulics
-    return h.pump_flow_l_min + (h.diverter_flow_l_min if scenario == "approach-diverter" else 0.0)
+    return machine.hydraulics.pump_capacity_l_min(scenario == "approach-diverter")
 
 
 def build_node(scenario: str = "approach", *, machine: Machine | None = None, start_reach_m: float | None = None,
                faults: Iterable[FaultSpec] = (), seed: int = 0, nominal_valves: bool = False,
                db: GatewayDatabase | None = None, trace_period_s: float = 0.0,
-               max_substep_s: float = 0.001) -> SimNode:
+               max_substep_s: float = 0.001, fault_clock_phase: str | None = None) -> SimNode:
     """A SimNode for a scenario: CGD at start_reach_m on the approach line, at rest, the scenario's operator."""
     machine = machine or load_machine()
     start = machine.approach.min_reach_m if start_reach_m is None else start_reach_m
     params = mach.machine_params(machine, nominal=nominal_valves)
     state = mach.initial_state_at(machine, start, machine.approach.height_m, params)
     config = NodeConfig(pump_capacity_l_min=pump_capacity_l_min(scenario, machine),
-                        trace_period_s=trace_period_s, max_substep_s=max_substep_s)
+                        trace_period_s=trace_period_s, max_substep_s=max_substep_s,
+                        fault_clock_phase=fault_clock_phase)
     return SimNode(state, scenario_operator(scenario, machine, start), db=db, faults=faults, seed=seed,
                    config=config)

@@ -20,8 +20,7 @@ from typing import Callable, Iterable, Sequence
 from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, OtherFrame, ValveFrame, frame_crc
 from gateway.config import GatewayConfig
 from gateway.core import CycleReport, GatewayCore
-from gateway.j1939 import (PGN_DM1, PGN_TP_CM, PGN_TP_DT, TP_CM_BAM, Dtc, Frame, Lamps, parse_dm1, parse_id,
-                           reassemble_bam)
+from gateway.j1939 import Dm1Message, Frame, parse_id, read_dm1s
 from gateway.kinematics.geometry import Machine
 from gateway.safety import State
 from sim import machine as mach
@@ -203,47 +202,9 @@ def valve_spools(db: GatewayDatabase, frames: Iterable[Frame]) -> tuple[int, int
     return by[0], by[1], by[2]
 
 
-@dataclass(frozen=True)
-class Dm1:
-    """One DM1 the gateway sent (single frame or reassembled BAM)."""
-
-    t: float
-    lamps: Lamps
-    dtcs: tuple[Dtc, ...]
-    via_bam: bool
-
-    @property
-    def codes(self) -> set[tuple[int, int]]:
-        return {(d.spn, d.fmi) for d in self.dtcs}
-
-
-def dm1_messages(sent: Sequence[tuple[float, Frame]], gateway_sa: int = 0x2A) -> list[Dm1]:
-    """Every complete DM1 in a frame sequence, in order: single frames and BAM (TP.CM + TP.DT) sequences.
-
-    A BAM interrupted by a new TP.CM (the gateway restarts it when the DM1 changes) is dropped.
-    """
-    out: list[Dm1] = []
-    bam: list[Frame] | None = None
-    bam_t = 0.0
-    for t, f in sent:
-        jid = parse_id(f.arbitration_id)
-        if jid.sa != gateway_sa:
-            continue
-        if jid.pgn == PGN_DM1:
-            lamps, dtcs = parse_dm1(f.data)
-            out.append(Dm1(t, lamps, tuple(dtcs), False))
-        elif jid.pgn == PGN_TP_CM and f.data[0] == TP_CM_BAM:
-            pgn = int.from_bytes(f.data[5:8], "little")
-            bam, bam_t = ([f] if pgn == PGN_DM1 else None), t
-        elif jid.pgn == PGN_TP_DT and bam is not None:
-            bam.append(f)
-            if len(bam) == bam[0].data[3] + 1:
-                pgn, payload = reassemble_bam(bam)
-                assert pgn == PGN_DM1
-                lamps, dtcs = parse_dm1(payload)
-                out.append(Dm1(bam_t, lamps, tuple(dtcs), True))
-                bam = None
-    return out
+def dm1_messages(sent: Sequence[tuple[float, Frame]], gateway_sa: int = 0x2A) -> list[Dm1Message]:
+    """Every complete DM1 the gateway sent, in order (gateway.j1939.read_dm1s)."""
+    return read_dm1s(sent, gateway_sa)
 
 
 def counters_frames(db: GatewayDatabase, sent: Iterable[tuple[float, Frame]]) -> list[tuple[float, dict]]:
@@ -304,7 +265,7 @@ def bad_crc(frame: RawFrame) -> RawFrame:
 
 
 __all__ = [
-    "CYCLE_S", "ENABLE", "ENABLED", "NEUTRAL", "PUSH", "Cycle", "Dm1", "Rig", "RawFrame", "StickOperator",
+    "CYCLE_S", "ENABLE", "ENABLED", "NEUTRAL", "PUSH", "Cycle", "Rig", "RawFrame", "StickOperator",
     "bad_crc", "counters_frames", "dm1_messages", "is_joystick", "is_sensor", "map_frames", "resealed_sensor",
     "same_message", "seal", "sensor_fields", "valve_frames", "valve_spools",
 ]

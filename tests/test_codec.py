@@ -17,7 +17,7 @@ from gateway.codec import (
     ActiveMode,
     CounterCheck,
     CounterResult,
-    Cylinder,
+    CylinderIndex,
     Dtc,
     Frame,
     GatewayDatabase,
@@ -72,7 +72,7 @@ def test_frame_crc_covers_pgn_then_bytes_0_to_6():
     data = bytes.fromhex("6239FCFFFFFFF5")
     assert frame_crc(0xFF11, data) == crc8_j1850(bytes([0x11, 0xFF, 0x00]) + data)
     assert frame_crc(0xFF11, data) != frame_crc(0xFF12, data)
-    frame = DB.encode_sensor(Cylinder.ARM, 0.7345, SensorStatus.OK, 5)
+    frame = DB.encode_sensor(CylinderIndex.ARM, 0.7345, SensorStatus.OK, 5)
     assert frame.data == data + bytes((frame_crc(0xFF11, data),))
 
 
@@ -100,7 +100,7 @@ def test_joystick_neutral_and_full_deflection():
 
 
 def test_sensor_round_trip():
-    for cylinder, rod_m in ((Cylinder.BOOM, 0.0), (Cylinder.ARM, 0.7345), (Cylinder.STAND, 1.5)):
+    for cylinder, rod_m in ((CylinderIndex.BOOM, 0.0), (CylinderIndex.ARM, 0.7345), (CylinderIndex.STAND, 1.5)):
         frame = DB.encode_sensor(cylinder, rod_m, SensorStatus.DEGRADED, 9)
         assert frame.arbitration_id == 0x0CFF1030 + 0x101 * cylinder
         got = DB.decode(*frame)
@@ -108,18 +108,18 @@ def test_sensor_round_trip():
 
 
 def test_sensor_resolution_is_0_05_mm():
-    got = DB.decode(*DB.encode_sensor(Cylinder.BOOM, 0.123456, SensorStatus.OK, 0))
+    got = DB.decode(*DB.encode_sensor(CylinderIndex.BOOM, 0.123456, SensorStatus.OK, 0))
     assert got.rod_m == pytest.approx(0.12345, abs=1e-9)
 
 
 def test_valve_round_trip_and_bytes():
-    frame = DB.encode_valve(Cylinder.STAND, -300.4, ValveState.RETRACT, False, 15)
+    frame = DB.encode_valve(CylinderIndex.STAND, -300.4, ValveState.RETRACT, False, 15)
     assert frame.arbitration_id == 0x0CFF422A
     assert frame.data[:7] == bytes.fromhex("d4fee2ffffffff")  # -300 LE, state 2 + fail-safe 0, counter 15, pad 1s
     assert frame.data[7] == frame_crc(0xFF42, frame.data[:7])
-    assert DB.decode(*frame) == ValveFrame(Cylinder.STAND, -300, ValveState.RETRACT, False, 15)
-    failsafe = DB.decode(*DB.encode_valve(Cylinder.BOOM, 0, ValveState.BLOCK, True, 0))
-    assert failsafe == ValveFrame(Cylinder.BOOM, 0, ValveState.BLOCK, True, 0)
+    assert DB.decode(*frame) == ValveFrame(CylinderIndex.STAND, -300, ValveState.RETRACT, False, 15)
+    failsafe = DB.decode(*DB.encode_valve(CylinderIndex.BOOM, 0, ValveState.BLOCK, True, 0))
+    assert failsafe == ValveFrame(CylinderIndex.BOOM, 0, ValveState.BLOCK, True, 0)
 
 
 def test_status_round_trip():
@@ -151,7 +151,7 @@ def test_source_addresses_are_configurable():
     assert db.ids["BJM1"] == 0x0CFDD620 and db.ids["ValveArmSetpoint"] == 0x0CFF412B
     assert isinstance(db.decode(0x0CFDD620, DB.encode_joystick(0.1, 0).data), JoystickFrame)
     assert db.decode(*DB.encode_joystick(0.1, 0)).reason is RejectReason.OTHER_SOURCE
-    sensor = db.encode_sensor(Cylinder.ARM, 0.5, SensorStatus.OK, 1)
+    sensor = db.encode_sensor(CylinderIndex.ARM, 0.5, SensorStatus.OK, 1)
     assert sensor.arbitration_id == 0x0CFF1141 and isinstance(db.decode(*sensor), SensorFrame)
     assert db.encode_dm1(Lamps(), [])[0].arbitration_id == 0x18FECA2B
     with pytest.raises(ValueError, match="joystick_sa"):
@@ -171,27 +171,27 @@ def test_unknown_id():
 def test_other_source():
     got = DB.decode(0x0CFDD614, DB.encode_joystick(0.3, 0).data)
     assert got.reason is RejectReason.OTHER_SOURCE and got.message_name == "BJM1"
-    boom = DB.encode_sensor(Cylinder.BOOM, 0.2, SensorStatus.OK, 0)
+    boom = DB.encode_sensor(CylinderIndex.BOOM, 0.2, SensorStatus.OK, 0)
     assert DB.decode(0x0CFF1031, boom.data).reason is RejectReason.OTHER_SOURCE
 
 
 def test_wrong_length():
     joy = DB.encode_joystick(0.3, 0)
     assert DB.decode(BJM1_ID, joy.data[:7]).reason is RejectReason.WRONG_LENGTH
-    sensor = DB.encode_sensor(Cylinder.ARM, 0.2, SensorStatus.OK, 0)
+    sensor = DB.encode_sensor(CylinderIndex.ARM, 0.2, SensorStatus.OK, 0)
     got = DB.decode(sensor.arbitration_id, sensor.data + bytes(4))
     assert got == Rejected(RejectReason.WRONG_LENGTH, "CylArmPosition", "length 12, expected 8")
     assert DB.decode(sensor.arbitration_id, b"").reason is RejectReason.WRONG_LENGTH
 
 
 def test_bad_checksum():
-    sensor = DB.encode_sensor(Cylinder.ARM, 0.2, SensorStatus.OK, 0)
+    sensor = DB.encode_sensor(CylinderIndex.ARM, 0.2, SensorStatus.OK, 0)
     flipped = bytearray(sensor.data)
     flipped[0] ^= 0x01
     assert DB.decode(sensor.arbitration_id, bytes(flipped)).reason is RejectReason.BAD_CHECKSUM
-    boom = DB.encode_sensor(Cylinder.BOOM, 0.2, SensorStatus.OK, 0)
+    boom = DB.encode_sensor(CylinderIndex.BOOM, 0.2, SensorStatus.OK, 0)
     assert DB.decode(0x0CFF1131, boom.data).reason is RejectReason.BAD_CHECKSUM  # boom payload on the arm id
-    valve = DB.encode_valve(Cylinder.ARM, 100, ValveState.EXTEND, False, 0)
+    valve = DB.encode_valve(CylinderIndex.ARM, 100, ValveState.EXTEND, False, 0)
     assert DB.decode(valve.arbitration_id, valve.data[:7] + b"\x00").reason is RejectReason.BAD_CHECKSUM
 
 
@@ -199,7 +199,7 @@ def test_bad_counter_from_real_frames():
     check = CounterCheck()
     results = []
     for counter in (14, 15, 0, 0, 3):
-        got = DB.decode(*DB.encode_sensor(Cylinder.BOOM, 0.5, SensorStatus.OK, counter))
+        got = DB.decode(*DB.encode_sensor(CylinderIndex.BOOM, 0.5, SensorStatus.OK, counter))
         results.append(check.check(got.counter))
     assert results == [CounterResult.FIRST, CounterResult.OK, CounterResult.OK, CounterResult.REPEAT,
                        CounterResult.JUMP]
@@ -222,9 +222,9 @@ def test_out_of_range():
 
 
 def test_not_available():
-    assert DB.decode(*DB.encode_sensor(Cylinder.ARM, None, SensorStatus.OK, 0)).reason is RejectReason.NOT_AVAILABLE
+    assert DB.decode(*DB.encode_sensor(CylinderIndex.ARM, None, SensorStatus.OK, 0)).reason is RejectReason.NOT_AVAILABLE
     for status in (SensorStatus.ERROR, SensorStatus.NOT_AVAILABLE):
-        got = DB.decode(*DB.encode_sensor(Cylinder.ARM, 0.4, status, 0))
+        got = DB.decode(*DB.encode_sensor(CylinderIndex.ARM, 0.4, status, 0))
         assert got.reason is RejectReason.NOT_AVAILABLE and status.name in got.detail
     for raw in (1022, 1023):
         joy = DB.decode(*DB.encode_joystick(0.0, 0.4, y_raw_override=raw))
@@ -350,6 +350,24 @@ def test_dm1_bam_round_trip_many_dtcs():
         j1939.reassemble_bam(frames[:-1])
 
 
+def test_read_dm1s_single_frames_bams_and_what_is_not_a_dm1():
+    one = DB.encode_dm1(Lamps(amber_warning=1), [(523000, 2, 1)])
+    two = DB.encode_dm1(Lamps(amber_warning=1), [(523000, 2, 1), (520201, 9, 1)])
+    foreign = [Frame(f.arbitration_id & ~0xFF | 0x13, f.data) for f in one]  # the same DM1 from another node
+    timed = [(0.0, one[0]), (0.1, foreign[0]), (0.2, two[0]), (0.25, two[1]), (0.3, two[2]),
+             (0.4, two[0]), (0.45, two[1]), (0.5, two[0]), (0.55, two[1]), (0.6, two[2])]
+    got = j1939.read_dm1s(timed, 0x2A)
+    # the second BAM is interrupted by a third TP.CM: not received; the third completes at its last packet
+    assert [(m.t_s, m.started_s, m.via_bam, m.codes) for m in got] == [
+        (0.0, 0.0, False, {(523000, 2)}),
+        (0.3, 0.2, True, {(523000, 2), (520201, 9)}),
+        (0.6, 0.5, True, {(523000, 2), (520201, 9)}),
+    ]
+    lost = [(0.0, two[0]), (0.1, two[2]), (0.2, two[2])]  # packet 1 lost, packet 2 twice: does not reassemble
+    assert j1939.read_dm1s(lost, 0x2A) == []
+    assert [m.codes for m in j1939.read_dm1s(timed[:2], None)] == [{(523000, 2)}, {(523000, 2)}]
+
+
 def test_bam_limits_and_ids():
     with pytest.raises(ValueError):
         j1939.bam_frames(j1939.PGN_DM1, bytes(8), 0x2A)
@@ -397,7 +415,7 @@ def test_decode_never_raises_on_known_ids(base, sa, data):
 
 @settings(max_examples=300, deadline=None)
 @given(
-    section=st.sampled_from(list(Cylinder)),
+    section=st.sampled_from(list(CylinderIndex)),
     spool=st.integers(-1000, 1000),
     counter=st.integers(0, 15),
 )
@@ -555,7 +573,7 @@ def _us(fn, number: int = 300) -> float:
 
 
 def test_codec_speed_per_frame(capsys):
-    sensor = DB.encode_sensor(Cylinder.ARM, 0.5, SensorStatus.OK, 1)
+    sensor = DB.encode_sensor(CylinderIndex.ARM, 0.5, SensorStatus.OK, 1)
     joy = DB.encode_joystick(0.5, 0.1)
     times = {
         "decode sensor": _us(lambda: DB.decode(*sensor)),

@@ -24,6 +24,21 @@ def test_defaults_match_the_brief():
     assert not cfg.diverter
 
 
+def test_a_sensor_address_per_actuator_with_the_table_default():
+    """addresses.NAME_sensor_sa for each row of gateway.actuators, defaulting to the row's address, and the DBC's
+    sensor ids carry those addresses: a fourth actuator without its address field fails here."""
+    from gateway.actuators import ACTUATORS
+    from gateway.codec import GatewayDatabase
+
+    fields = {f.name: f.default for f in dataclasses.fields(GatewayConfig().addresses)}
+    assert {n for n in fields if n.endswith("_sensor_sa")} == {f"{a.name}_sensor_sa" for a in ACTUATORS}
+    assert GatewayConfig().sensor_sas == tuple(a.sensor_sa for a in ACTUATORS)
+    db = GatewayDatabase()
+    assert [db.ids[a.sensor_message] & 0xFF for a in ACTUATORS] == [a.sensor_sa for a in ACTUATORS]
+    moved = parse_config({"addresses": {"arm_sensor_sa": 0x41}}, "t.toml")
+    assert moved.sensor_sas == (0x30, 0x41, 0x32)
+
+
 def test_example_config_loads_and_lists_every_field_with_its_default():
     cfg = load_config(EXAMPLE)
     data = tomllib.loads(EXAMPLE.read_text())

@@ -352,7 +352,7 @@ def test_fault_stops_reports_and_latches(machine, name):
 
     # -- DM1 in that very step ----------------------------------------------------------------------------
     rig.run(0.15)  # lets a BAM's TP.DT packets (50 ms apart) go out
-    dm1 = [d for d in dm1_messages(rig.sent_since(detect.t)) if d.t == detect.t]
+    dm1 = [d for d in dm1_messages(rig.sent_since(detect.t)) if d.started_s == detect.t]
     assert len(dm1) == 1, dm1
     assert dm1[0].codes == {(f.spn, f.fmi) for f in expected}
     assert dm1[0].via_bam == (len(expected) > 1)

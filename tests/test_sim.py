@@ -27,7 +27,7 @@ from gateway.safety import State
 from gateway.valve import machine_valves, velocity_for_flow_m_s
 from sim import machine as mach
 from sim import valves
-from sim.faults import FaultInjector, FaultKind, FaultSpec, parse_fault
+from sim.faults import FaultInjector, InjectionKind, FaultSpec, parse_fault
 from sim.node import SimNode, gateway_view
 from sim.openloop import run_open_loop
 from sim.operators import (
@@ -236,7 +236,7 @@ def test_sensor_noise_std_and_seed():
 
 # ---- operators -----------------------------------------------------------------------------------------------
 
-def pose_at(machine, x: float, y: float = HEIGHT_M) -> mach.Pose:
+def pose_at(machine, x: float, y: float = HEIGHT_M) -> mach.MachinePose:
     return mach.pose(mach.initial_state_at(machine, x, y))
 
 
@@ -367,7 +367,7 @@ JOY_ID = DB.ids["BJM1"]
 
 
 def test_every_fault_leaves_frames_alone_outside_its_window(machine):
-    for kind in FaultKind:
+    for kind in InjectionKind:
         spec = FaultSpec(kind, "boom", 0.1, 0.2)
         rows, _ = run_injector(machine, spec)
         for t, sent, out in rows:
@@ -444,7 +444,7 @@ def test_counter_repeat_and_skip(machine):
 def test_parse_fault():
     spec = parse_fault("delay:joystick:1:3.5:delay_s=0.08")
     assert (spec.kind, spec.target, spec.t_start_s, spec.t_end_s, dict(spec.params)) == (
-        FaultKind.DELAY, "joystick", 1.0, 3.5, {"delay_s": 0.08})
+        InjectionKind.DELAY, "joystick", 1.0, 3.5, {"delay_s": 0.08})
     for bad in ("drop:boom:1", "nope:boom:1:2", "drop:wheel:1:2", "drop:boom:2:1", "freeze:joystick:1:2",
                 "delay:boom:1:2:speed=3", "drop:boom:a:2"):
         with pytest.raises(ValueError):
@@ -488,6 +488,20 @@ def test_node_faults_apply_to_its_frames(machine):
     assert not [t for t, i in ids if i == BOOM_ID and 0.05 <= t < 0.1]
     assert len([t for t, i in ids if i == BOOM_ID]) == 10
     assert node.summary()["faults_affected"] == {"drop:sensors": 15}
+
+
+def test_node_fault_clock_counts_from_a_phase(machine):
+    """drop:boom:0.1:0.2 from the operator's forward phase: nothing dropped before it, 10 frames from 0.1 s after."""
+    node = build_node("approach", faults=[parse_fault("drop:boom:0.1:0.2")], fault_clock_phase="forward")
+    ids = [(k * 0.001, f.arbitration_id) for k in range(1500) for f in node.step(k * 0.001)]
+    forward = node.phase_time("forward")
+    assert forward is not None and forward >= 0.5  # neutral 0.3 s + enable 0.2 s
+    boom = [t for t, i in ids if i == BOOM_ID]
+    missing = [t for t in np.arange(0.0, 1.5, 0.01) if not any(abs(b - t) < 1e-6 for b in boom)]
+    assert len(missing) == 10 and all(forward + 0.1 - 1e-6 <= t < forward + 0.2 for t in missing), missing
+    assert node.summary()["faults_affected"] == {"drop:boom": 10}
+    never = build_node("idle", faults=[parse_fault("drop:boom:0:1")], fault_clock_phase="forward")
+    assert all(any(f.arbitration_id == BOOM_ID for f in never.step(k * 0.01)) for k in range(100))
 
 
 def test_node_step_is_cheap(machine):

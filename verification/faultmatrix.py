@@ -38,10 +38,10 @@ from typing import Any, Callable, Iterable, Sequence
 import can
 
 from gateway import safety
-from gateway.codec import GatewayDatabase, JoystickFrame, Rejected, RejectReason, ValveFrame
+from gateway.codec import GatewayDatabase, JoystickFrame, ValveFrame
 from gateway.config import GatewayConfig
 from gateway.core import GatewayCore
-from gateway.j1939 import PGN_DM1, PGN_TP_CM, PGN_TP_DT, Frame, parse_dm1, parse_id, reassemble_bam
+from gateway.j1939 import Frame, read_dm1s
 from gateway.kinematics import load_machine
 from gateway.kinematics.geometry import Machine
 
@@ -426,25 +426,10 @@ def valve_cycles(rec: Recorded) -> list[tuple[float, tuple[ValveFrame | None, ..
 
 def dm1_after(rec: Recorded, t0: float) -> tuple[float, list[tuple[int, int]]] | None:
     """The first DM1 from the gateway at or after t0 with at least one DTC: (time, [(SPN, FMI)])."""
-    bam: list[Frame] = []
-    for t, i, d, sender in rec.frames:
-        if sender != "gw" or t < t0 - 1e-9:
-            continue
-        pgn = parse_id(i).pgn
-        payload = None
-        if pgn == PGN_DM1:
-            payload = d
-        elif pgn == PGN_TP_CM and d[0] == 32 and int.from_bytes(d[5:8], "little") == PGN_DM1:
-            bam = [Frame(i, d)]
-        elif pgn == PGN_TP_DT and bam:
-            bam.append(Frame(i, d))
-            if len(bam) == bam[0].data[3] + 1:
-                payload = reassemble_bam(bam)[1]
-                bam = []
-        if payload is not None:
-            _, dtcs = parse_dm1(payload)
-            if dtcs:
-                return t, [(x.spn, x.fmi) for x in dtcs]
+    frames = ((t, Frame(i, d)) for t, i, d, sender in rec.frames if sender == "gw" and t >= t0 - 1e-9)
+    for m in read_dm1s(frames, None):
+        if m.dtcs:
+            return m.t_s, [(x.spn, x.fmi) for x in m.dtcs]
     return None
 
 

@@ -100,8 +100,9 @@ def measure_pingpong(channel: str, n: int = PINGS) -> dict[str, float]:
     """n round trips between this process and a forked echo process on the CAN interface."""
     ping_id, pong_id = 0x18FFF001 | socket.CAN_EFF_FLAG, 0x18FFF002 | socket.CAN_EFF_FLAG
     a, b = _can_socket(channel), _can_socket(channel)
-    a.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", pong_id, 0x1FFFFFFF | socket.CAN_EFF_FLAG))
-    b.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", ping_id, 0x1FFFFFFF | socket.CAN_EFF_FLAG))
+    exact = 0x1FFFFFFF | socket.CAN_EFF_FLAG
+    a.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", pong_id, exact))
+    b.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", ping_id, exact))
     echo = os.fork()
     if echo == 0:
         a.close()

@@ -22,10 +22,11 @@ from typing import Any
 
 import numpy as np
 
+from .. import actuators
 from ..errors import ConfigError, parse_toml, read_toml
 
-CYLINDER_NAMES: tuple[str, str, str] = ("boom", "arm", "stand")
-"""The three cylinders in the order every array in the kinematic layer uses."""
+CYLINDER_NAMES: tuple[str, ...] = actuators.NAMES
+"""The cylinders in the order every array in the kinematic layer uses (gateway.actuators)."""
 
 LINK_BASE, LINK_BOOM, LINK_ARM, LINK_CGD = 0, 1, 2, 3
 PARENT_LINK: tuple[int, int, int] = (LINK_BASE, LINK_BOOM, LINK_ARM)
@@ -84,6 +85,10 @@ class Hydraulics:
     pressure_mpa: float
     valve_flow_l_min: float
     valve_deadband_permille: float
+
+    def pump_capacity_l_min(self, diverter: bool) -> float:
+        """Pump flow available to the cylinders, with the diverter's flow added when it is on."""
+        return self.pump_flow_l_min + (self.diverter_flow_l_min if diverter else 0.0)
 
 
 @dataclass(frozen=True)

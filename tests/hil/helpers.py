@@ -21,18 +21,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
+from gateway.codec import SENSOR_MESSAGES, VALVE_MESSAGES, GatewayDatabase
+
 REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "lp19_gateway.dbc"
 FIGURES = REPO / "out" / "hil_figures.json"
 PYTHON = sys.executable
-GATEWAY_SA = 0x2A
 RCVBUF = 8 * 1024 * 1024
 
-ID_BJM1 = 0x0CFDD613
-ID_BOOM, ID_ARM, ID_STAND = 0x0CFF1030, 0x0CFF1131, 0x0CFF1232
-ID_VALVES = (0x0CFF402A, 0x0CFF412A, 0x0CFF422A)
-ID_STATUS, ID_COUNTERS, ID_DM1 = 0x18FF502A, 0x18FF512A, 0x18FECA2A
-ID_TP_CM, ID_TP_DT = 0x1CECFF2A, 0x1CEBFF2A
+_IDS = GatewayDatabase().ids
+"""Every frame id of the packaged DBC with the default addresses, as `gateway run` uses them."""
+GATEWAY_SA = _IDS["GatewayStatus"] & 0xFF
+ID_BJM1 = _IDS["BJM1"]
+ID_SENSORS = tuple(_IDS[m] for m in SENSOR_MESSAGES)
+ID_BOOM = ID_SENSORS[0]
+"""The first actuator's sensor: the one the HIL fault injections tamper with."""
+ID_VALVES = tuple(_IDS[m] for m in VALVE_MESSAGES)
+ID_STATUS, ID_COUNTERS, ID_DM1 = _IDS["GatewayStatus"], _IDS["GatewayCounters"], _IDS["DM1"]
+ID_TP_CM, ID_TP_DT = _IDS["TP_CM_BAM"], _IDS["TP_DT"]
 GATEWAY_IDS = (*ID_VALVES, ID_STATUS, ID_COUNTERS, ID_DM1, ID_TP_CM, ID_TP_DT)
 CYCLE_S = 0.010
 
@@ -215,14 +221,21 @@ def raise_rcvbuf(sock: socket.socket, size: int = RCVBUF) -> None:
 
 
 class Monitor:
-    """A python-can reader of the gateway's frames in a thread of the test process, for 'wait until' checks."""
+    """A python-can reader in a thread of the test process: the 29-bit frames the kernel filter lets through (ids,
+    or source addresses, or None for all), with kernel timestamps, for 'wait until' checks and as a record."""
 
-    def __init__(self, channel: str, ids: Iterable[int] = GATEWAY_IDS) -> None:
+    def __init__(self, channel: str, ids: Iterable[int] | None = GATEWAY_IDS, *,
+                 source_addresses: Iterable[int] | None = None, rcvbuf: int = RCVBUF) -> None:
         import can
 
-        filters = [{"can_id": i, "can_mask": 0x1FFFFFFF, "extended": True} for i in ids]
+        if source_addresses is not None:
+            filters = [{"can_id": sa, "can_mask": 0xFF, "extended": True} for sa in source_addresses]
+        elif ids is not None:
+            filters = [{"can_id": i, "can_mask": 0x1FFFFFFF, "extended": True} for i in ids]
+        else:
+            filters = None
         self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True, can_filters=filters)
-        raise_rcvbuf(self.bus.socket)
+        raise_rcvbuf(self.bus.socket, rcvbuf)
         self.frames: list[tuple[float, int, bytes]] = []
         self._lock = threading.Lock()
         self._stop = False
@@ -231,8 +244,8 @@ class Monitor:
 
     def _run(self) -> None:
         while not self._stop:
-            msg = self.bus.recv(timeout=0.1)
-            if msg is not None:
+            msg = self.bus.recv(timeout=0.05)
+            if msg is not None and msg.is_extended_id and not msg.is_error_frame:
                 with self._lock:
                     self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
 
@@ -241,11 +254,14 @@ class Monitor:
             return list(self.frames)
 
     def wait_for(self, what: str, cond: Callable[[list[tuple[float, int, bytes]]], bool], timeout: float,
-                 bench: Bench | None = None, poll: float = 0.05) -> None:
+                 bench: Bench | None = None, poll: float = 0.05, check: Callable[[], None] | None = None) -> None:
+        """Until cond(frames so far); fail on timeout, or when a bench process has died (or check() raises)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if cond(self.snapshot()):
                 return
+            if check is not None:
+                check()
             if bench is not None:
                 dead = [p for p in bench.procs if not p.alive() and p.popen.returncode not in (0, None)]
                 if dead:
@@ -254,10 +270,12 @@ class Monitor:
         raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}\n"
                              + (bench.describe() if bench else ""))
 
-    def close(self) -> None:
+    def close(self) -> list[tuple[float, int, bytes]]:
+        """Stop reading; the frames recorded."""
         self._stop = True
         self._thread.join(timeout=2)
         self.bus.shutdown()
+        return self.snapshot()
 
 
 def moving(frames: list[tuple[float, int, bytes]]) -> bool:
@@ -373,29 +391,11 @@ def periods_ms(recs: list[Rec], fid: int, t0: float = -math.inf, t1: float = mat
 
 
 def dm1_dtcs_after(recs: list[Rec], t0: float) -> list[tuple[float, list[tuple[int, int]]]]:
-    """Every DM1 after t0 (single frame, or TP BAM reassembled at its last packet): (time, [(spn, fmi)])."""
-    from gateway.j1939 import Frame, parse_dm1, reassemble_bam
+    """Every DM1 of the gateway after t0 (a single frame, or a TP BAM at its last packet): (time, [(spn, fmi)])."""
+    from gateway.j1939 import Frame, read_dm1s
 
-    out = []
-    bam: list = []
-    for r in recs:
-        if r.t < t0:
-            continue
-        if r.fid == ID_DM1:
-            _, dtcs = parse_dm1(r.data)
-            out.append((r.t, [(d.spn, d.fmi) for d in dtcs]))
-        elif r.fid == ID_TP_CM:
-            bam = [Frame(r.fid, r.data)]
-        elif r.fid == ID_TP_DT and bam:
-            bam.append(Frame(r.fid, r.data))
-            try:
-                _, payload = reassemble_bam(bam)
-            except ValueError:
-                continue
-            _, dtcs = parse_dm1(payload)
-            out.append((r.t, [(d.spn, d.fmi) for d in dtcs]))
-            bam = []
-    return out
+    return [(m.t_s, [(d.spn, d.fmi) for d in m.dtcs])
+            for m in read_dm1s(((r.t, Frame(r.fid, r.data)) for r in recs if r.t >= t0), GATEWAY_SA)]
 
 
 # --------------------------------------------------------------------------- figures

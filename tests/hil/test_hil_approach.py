@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from helpers import (
-    CYCLE_S, DBC, ID_COUNTERS, ID_DM1, ID_STATUS, ID_VALVES, PYTHON, Bench, Spinner, Timer, finish, gateway_loop_figures,
-    idle_rate, periods_ms, read_candump, read_gateway_log, sim_summary, start_pair, valve_sets, wait_stderr,
+    CYCLE_S, DBC, GATEWAY_IDS, ID_COUNTERS, ID_DM1, ID_STATUS, ID_TP_CM, ID_TP_DT, ID_VALVES, PYTHON, Bench, Spinner,
+    Timer, finish, gateway_loop_figures, idle_rate, periods_ms, read_candump, read_gateway_log, sim_summary, start_pair, valve_sets, wait_stderr,
 )
 
 pytestmark = pytest.mark.hil
@@ -122,7 +122,7 @@ def _cantools_decode(lines: list[str]) -> list[tuple[str, str]]:
 
 def test_candump_and_cantools_match_gateway_log(approach, figures):
     dump, tx = approach["dump"], approach["tx"]
-    gw_ids = {*ID_VALVES, ID_STATUS, ID_COUNTERS, ID_DM1, 0x1CECFF2A, 0x1CEBFF2A}
+    gw_ids = set(GATEWAY_IDS)
     bus_tx = [r for r in dump if r.ext and r.fid in gw_ids]
     decoded = _cantools_decode([r.line for r in bus_tx])
     assert len(decoded) == len(bus_tx), f"cantools decoded {len(decoded)} of {len(bus_tx)} lines"
@@ -149,7 +149,7 @@ def test_candump_and_cantools_match_gateway_log(approach, figures):
         if logged != seen[:len(logged)] or not 0 <= extra <= (1 if fid in (ID_STATUS, ID_COUNTERS, ID_DM1) else 0):
             first = next((i for i, (a, b) in enumerate(zip(logged, seen)) if a != b), min(len(logged), len(seen)))
             mismatches[f"{fid:08X}"] = {"log": len(logged), "bus": len(seen), "first_difference": first}
-    loop_ids = set(ID_VALVES) | {0x1CECFF2A, 0x1CEBFF2A}
+    loop_ids = set(ID_VALVES) | {ID_TP_CM, ID_TP_DT}
     order_log = [(r.fid, r.data) for r in tx if r.fid in loop_ids]
     order_bus = [(r.fid, r.data) for r in bus_tx if r.fid in loop_ids]
     figures({"frames_on_bus_from_gateway": len(bus_tx), "frames_in_gateway_log_tx": len(tx),

@@ -7,15 +7,17 @@ Marker hil_matrix (also hil). Run it by hand with:
 
 Each case starts `gateway run --interface socketcan --channel vcan0`, waits for its first GatewayStatus (Python
 starts in 2-3 s in the guest; a sim started earlier has its operator push the stick before the gateway is up, and
-the gateway rightly waits for neutral), then `python -m sim --scenario approach --fault ...` with the fault at
-SIM_FAULT_AT_S of the sim's clock (the CGD is moving by then), and records every frame in this process
-(python-can socketcan, kernel timestamps, large receive buffer; the flood case records the flood with candump).
-The figures are measured from the frames with the same code as the virtual bus (verification.faultmatrix.measure).
-The fault's first frame is taken on the sim's clock: the sim's first frame on the bus is its t = 0. The gateway
-and the sim run SCHED_FIFO 40 / 30 with LP19_HIL_RT=1, as in the other HIL tests.
+the gateway rightly waits for neutral), then `python -m sim --scenario approach --fault ... --fault-from
+forward` with the fault FAULT_AFTER_FORWARD_S after the operator pushed forward (the CGD is moving then, also when
+a start-up fault had to be acknowledged first: the operator does that at neutral, with enable presses), and
+records every frame in this process (python-can socketcan, kernel timestamps, large receive buffer; the flood
+case records the flood with candump). The figures are measured from the frames with the same code as the
+virtual bus (verification.faultmatrix.measure). The fault's first frame is taken on the sim's clock: the sim's
+first frame on the bus is its t = 0, and its summary gives when the operator pushed forward. The gateway and the
+sim run SCHED_FIFO 40 / 30 with LP19_HIL_RT=1, as in the other HIL tests.
 
-Not on vcan: the operator's recovery (python -m sim plays the ApproachOperator, which never acknowledges a
-fault), enable released and stick deflected at start-up (they need a scripted operator on the joystick).
+Not on vcan: the operator's recovery (python -m sim plays the ApproachOperator, which acknowledges only a
+start-up fault, before its push), enable released and stick deflected at start-up (they need a scripted operator on the joystick).
 The gateway-killed case is a real SIGKILL; time to neutral there is from the last setpoint frame to the rods
 standing still in the sensor frames (the sim's valve timeout 100 ms plus the rods' velocity lag), and the sim's
 own summary reports the setpoint timeouts.
@@ -27,7 +29,6 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -39,22 +40,26 @@ from verification import faultmatrix as fm
 from gateway.codec import GatewayDatabase, SensorFrame
 from gateway.safety import CYLINDERS, Fault, FaultKind, fault_for
 from helpers import (
-    GATEWAY_RT_PRIORITY, ID_STATUS, SIM_RT_PRIORITY, moving, need, raise_rcvbuf, read_candump, realtime,
+    GATEWAY_RT_PRIORITY, GATEWAY_SA, ID_BJM1, ID_SENSORS, ID_STATUS, SIM_RT_PRIORITY, Monitor, moving, need,
+    read_candump, realtime,
 )
 
 pytestmark = [pytest.mark.hil, pytest.mark.hil_matrix]
 
 ROOT = Path(__file__).resolve().parents[2]
 OUT = ROOT / "out" / "fault_matrix_vcan.json"
-SIM_FAULT_AT_S = 3.0
+FAULT_AFTER_FORWARD_S = 2.5
+"""The fault's start after the operator's push (the sim's --fault-from forward; the push comes 0.5 s after the
+sim's start when the gateway is READY at once): the CGD is at full coordinated speed by then."""
 WINDOW_S = 0.3
-SIM_DURATION_S = 5.0
+SIM_DURATION_S = 6.0
 DTC_FOLLOW_S = 0.2
 """After a sensor timeout that won the race, the expected DTC must be in a DM1 within this time."""
-GATEWAY_SA = 0x2A
-SIM_SAS = (0x13, 0x30, 0x31, 0x32)
-"""Source addresses of the sim's joystick and three sensors."""
+SIM_SAS = (ID_BJM1 & 0xFF, *(i & 0xFF for i in ID_SENSORS))
+"""Source addresses of the sim's joystick and sensors."""
 GATEWAY_UP_S = 30.0
+RECORDER_RCVBUF = 16 * 1024 * 1024
+"""The matrix records every frame of the session (the flood's too) in this process."""
 DB = GatewayDatabase()
 VCAN_CASES = ("joystick_timeout", "joystick_1022", "joystick_1023", "sensor_timeout", "sensor_stuck", "sensor_jump",
               "sensor_noise", "checksum", "counter_repeat", "counter_skip", "out_of_range_sensor",
@@ -62,52 +67,18 @@ VCAN_CASES = ("joystick_timeout", "joystick_1022", "joystick_1023", "sensor_time
 RESULTS: dict[str, dict] = {}
 
 
-class Recorder:
-    """Every frame on the channel, in a thread, with its kernel timestamp."""
+def _wait_for_gateway(rec: Monitor, gw: subprocess.Popen) -> None:
+    """Until the gateway's first GatewayStatus is on the bus; fail with its stderr if it exits or is late."""
+    def alive() -> None:
+        if gw.poll() is not None:
+            raise AssertionError(f"gateway exited {gw.returncode} before its first status: {gw.stderr.read()}")
 
-    def __init__(self, channel: str, source_addresses: tuple[int, ...] | None = None) -> None:
-        import can
+    rec.wait_for("the gateway's first GatewayStatus", lambda fr: any(i == ID_STATUS for _, i, _ in fr[:400]),
+                 GATEWAY_UP_S, check=alive)
 
-        filters = None if source_addresses is None else [
-            {"can_id": sa, "can_mask": 0xFF, "extended": True} for sa in source_addresses]
-        self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True, can_filters=filters)
-        raise_rcvbuf(self.bus.socket, 16 * 1024 * 1024)
-        self.frames: list[tuple[float, int, bytes]] = []
-        self._stop = False
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
 
-    def _run(self) -> None:
-        while not self._stop:
-            m = self.bus.recv(timeout=0.05)
-            if m is not None and m.is_extended_id and not m.is_error_frame:
-                self.frames.append((m.timestamp, m.arbitration_id, bytes(m.data)))
-
-    def wait_for_gateway(self, gw: subprocess.Popen, timeout_s: float = GATEWAY_UP_S) -> None:
-        """Until the gateway's first GatewayStatus is on the bus; fail with its stderr if it exits or is late."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if any(i == ID_STATUS for _, i, _ in self.frames[:400]):
-                return
-            if gw.poll() is not None:
-                raise AssertionError(f"gateway exited {gw.returncode} before its first status: {gw.stderr.read()}")
-            time.sleep(0.05)
-        raise AssertionError(f"no GatewayStatus from the gateway within {timeout_s:g} s")
-
-    def wait_for_motion(self, timeout_s: float = 20.0) -> None:
-        """Until a valve setpoint with a non-zero spool command is on the bus."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if moving(self.frames):
-                return
-            time.sleep(0.05)
-        raise AssertionError(f"the valves did not move within {timeout_s:g} s")
-
-    def close(self) -> list[tuple[float, int, bytes]]:
-        self._stop = True
-        self._thread.join(2.0)
-        self.bus.shutdown()
-        return self.frames
+def _wait_for_motion(rec: Monitor, timeout_s: float = 20.0) -> None:
+    rec.wait_for("a valve setpoint with a non-zero spool command", moving, timeout_s)
 
 
 def _gateway(channel: str, *extra: str) -> subprocess.Popen:
@@ -122,13 +93,15 @@ def _sim(channel: str, faults: tuple[str, ...]) -> subprocess.Popen:
             "--duration", str(SIM_DURATION_S)]
     for f in faults:
         args += ["--fault", f]
+    if faults:
+        args += ["--fault-from", "forward"]
     return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _shift(spec: str) -> str:
-    """The virtual case's fault spec moved to SIM_FAULT_AT_S on the sim's clock."""
+    """The virtual case's fault spec moved to FAULT_AFTER_FORWARD_S after the operator's push."""
     kind, target, _, _, *rest = spec.split(":")
-    return ":".join([kind, target, f"{SIM_FAULT_AT_S:g}", f"{SIM_FAULT_AT_S + WINDOW_S:g}", *rest])
+    return ":".join([kind, target, f"{FAULT_AFTER_FORWARD_S:g}", f"{FAULT_AFTER_FORWARD_S + WINDOW_S:g}", *rest])
 
 
 def _recorded(frames: list[tuple[float, int, bytes]], t0: float) -> fm.Recorded:
@@ -172,12 +145,12 @@ def _state_changes(rec: fm.Recorded, until_s: float) -> list[tuple[float, str]]:
 
 @contextmanager
 def _session(channel: str, sim_faults: tuple[str, ...] = (),
-             rec: Recorder | None = None) -> Iterator[tuple[Recorder, subprocess.Popen, subprocess.Popen]]:
+             rec: Monitor | None = None) -> Iterator[tuple[Monitor, subprocess.Popen, subprocess.Popen]]:
     """A recorder, the gateway (up: its first status seen), then the sim; both stopped however the case ends."""
-    rec = rec if rec is not None else Recorder(channel)
+    rec = rec if rec is not None else Monitor(channel, None, rcvbuf=RECORDER_RCVBUF)
     gw = _gateway(channel)
     try:
-        rec.wait_for_gateway(gw)
+        _wait_for_gateway(rec, gw)
         sim = _sim(channel, sim_faults)
         try:
             yield rec, gw, sim
@@ -185,6 +158,13 @@ def _session(channel: str, sim_faults: tuple[str, ...] = (),
             _stop(sim)
     finally:
         _stop(gw)
+
+
+def _summary(sim: subprocess.Popen) -> dict:
+    """The JSON summary an ended sim printed on stdout."""
+    lines = [ln for ln in sim.stdout.read().splitlines() if ln.startswith("{")]
+    assert lines, f"the sim (exit {sim.returncode}) printed no summary: {sim.stderr.read()[-2000:]}"
+    return json.loads(lines[-1])
 
 
 def _stop(p: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int, str, str]:
@@ -212,7 +192,8 @@ def _write_results():
         order = [c.key for c in fm.cases()]
         rows = [RESULTS[k] for k in order if k in RESULTS]
         note = ("Real time, separate processes: `gateway run` and `python -m sim --scenario approach` on vcan0, "
-                f"fault at {SIM_FAULT_AT_S:g} s of the sim's clock for {WINDOW_S:g} s; frames recorded with kernel "
+                f"fault {FAULT_AFTER_FORWARD_S:g} s after the operator's push for {WINDOW_S:g} s; frames recorded "
+                "with kernel "
                 "timestamps. Recovery by the operator is not exercised here (python -m sim's ApproachOperator never "
                 "acknowledges a fault); enable release and stick deflected at start-up need a scripted operator "
                 "and are covered on the virtual bus only.")
@@ -224,27 +205,30 @@ def test_vcan_fault(vcan_channel, key):
     case = next(c for c in fm.cases() if c.key == key)
     with _session(vcan_channel, tuple(_shift(f) for f in case.sim_faults)) as (rec_bus, _, sim):
         sim.wait(timeout=SIM_DURATION_S + 20)
+        summary = _summary(sim)
     frames = rec_bus.close()
     t0 = _sim_t0(frames)
     rec = _recorded(frames, t0)
-    rec.fault_t_s = SIM_FAULT_AT_S
+    forward = summary["phase_times"].get("forward")
+    assert forward is not None, f"{key}: the operator never pushed forward: {summary}"
+    rec.fault_t_s = fault_t = forward + FAULT_AFTER_FORWARD_S
     row = fm.measure(case, rec)
     row.how = " + ".join(_shift(f) for f in case.sim_faults)
     row.recovery = ("not exercised on vcan (operator does not acknowledge); "
                     + ("stayed in FAULT (FailSafe set) to the end" if row.ready_s is None else
                        f"left FAULT at {row.ready_s:.2f} s"))
-    moving = [t for t, vs in fm.valve_cycles(rec) if SIM_FAULT_AT_S - 0.1 <= t < SIM_FAULT_AT_S
+    moving = [t for t, vs in fm.valve_cycles(rec) if fault_t - 0.1 <= t < fault_t
               and any(v is not None and v.spool_permille != 0 for v in vs)]
     row.extra["moving_before_fault"] = len(moving)
     RESULTS[key] = _row_dict(row)
     assert moving, (f"{key}: the CGD was not moving in the 100 ms before the fault; before it: gateway states "
-                    f"{_state_changes(rec, SIM_FAULT_AT_S)}, DM1 {fm.dm1_after(rec, 0.0)}")
+                    f"{_state_changes(rec, fault_t)}, DM1 {fm.dm1_after(rec, 0.0)}")
     assert row.neutral_ms is not None, f"{key}: no neutral valve frame set after the fault"
     assert row.non_neutral == 0
     # In real time a reading rejected by the gate does not refresh the sensor's age, so after a jump or a burst
     # the sensor timeout (50 ms) races the fifth rejection (40 ms + bus jitter): the first DM1 may carry the
     # timeout of the same sensor alone, and the expected DTC must then follow within DTC_FOLLOW_S.
-    later = _dtcs_until(rec, SIM_FAULT_AT_S, SIM_FAULT_AT_S + DTC_FOLLOW_S)
+    later = _dtcs_until(rec, fault_t, fault_t + DTC_FOLLOW_S)
     for f in case.expect:
         first = (f.spn, f.fmi) in [tuple(d) for d in row.dm1]
         raced = _timeout_of_same_sensor(f) in [tuple(d) for d in row.dm1] and (f.spn, f.fmi) in later
@@ -258,7 +242,7 @@ def test_vcan_flood(vcan_channel, tmp_path):
     case = next(c for c in fm.cases() if c.key == "flood")
     # On the guest's one vCPU a Python reader of the flood would take the CPU from the processes under test: this
     # process records the gateway's and the sim's frames (kernel filters), candump (C) the flood's.
-    rec_bus = Recorder(vcan_channel, source_addresses=(GATEWAY_SA, *SIM_SAS))
+    rec_bus = Monitor(vcan_channel, source_addresses=(GATEWAY_SA, *SIM_SAS), rcvbuf=RECORDER_RCVBUF)
     dump_path = tmp_path / "flood.log"
     with open(dump_path, "wb") as out:
         dump = subprocess.Popen([need("candump"), "-L", f"{vcan_channel},{fm.FLOOD_ID:08X}:1FFFFFFF"], stdout=out)
@@ -266,7 +250,7 @@ def test_vcan_flood(vcan_channel, tmp_path):
     n = round(WINDOW_S * per_s)
     try:
         with _session(vcan_channel, rec=rec_bus) as (_, _, sim):
-            rec_bus.wait_for_motion()
+            _wait_for_motion(rec_bus)
             time.sleep(1.0)
             # cangen (C) paces the flood at the 250 kbit/s full-load rate; a Python sender would starve the sim
             subprocess.run([need("cangen"), vcan_channel, "-e", "-I", f"{fm.FLOOD_ID:08X}", "-L", "8", "-D",
@@ -305,7 +289,7 @@ def test_vcan_flood(vcan_channel, tmp_path):
 def test_vcan_gateway_killed(vcan_channel):
     case = next(c for c in fm.cases() if c.key == "gateway_killed")
     with _session(vcan_channel) as (rec_bus, gw, sim):
-        rec_bus.wait_for_motion()
+        _wait_for_motion(rec_bus)
         time.sleep(1.0)
         gw.send_signal(signal.SIGKILL)
         gw.wait(timeout=5)
@@ -347,7 +331,7 @@ def test_vcan_bad_config(vcan_channel, tmp_path):
     case = next(c for c in fm.cases() if c.key == "bad_config")
     bad = tmp_path / "bad.toml"
     bad.write_text(fm.BAD_CONFIG, encoding="utf-8")
-    rec_bus = Recorder(vcan_channel)
+    rec_bus = Monitor(vcan_channel, None, rcvbuf=RECORDER_RCVBUF)
     gw = _gateway(vcan_channel, "--config", str(bad))
     gw.wait(timeout=20)
     rc, _, err = _stop(gw)
