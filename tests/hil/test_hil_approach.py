@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from helpers import (
-    CYCLE_S, DBC, GATEWAY_IDS, ID_COUNTERS, ID_DM1, ID_STATUS, ID_TP_CM, ID_TP_DT, ID_VALVES, PYTHON, Bench, Spinner,
-    Timer, finish, gateway_loop_figures, idle_rate, periods_ms, read_candump, read_gateway_log, sim_summary, start_pair, valve_sets, wait_stderr,
+    CYCLE_S, DBC, GATEWAY_IDS, ID_BJM1, ID_COUNTERS, ID_DM1, ID_STATUS, ID_TP_CM, ID_TP_DT, ID_VALVES, PYTHON,
+    Bench, Spinner, Timer, finish, gateway_loop_figures, idle_rate, periods_ms, read_candump, read_gateway_log,
+    sim_summary, start_pair, valve_sets, wait_stderr,
 )
 
 pytestmark = pytest.mark.hil
@@ -159,6 +160,15 @@ def test_candump_and_cantools_match_gateway_log(approach, figures):
     assert order_log == order_bus, "the loop-sent frames are in a different order on the bus than in the log"
 
 
+def _longest_gaps(dump: list, gw: list, n: int = 3) -> list[dict[str, float]]:
+    """The longest gaps between the gateway's boom setpoints (ms), and when each began, in seconds from the
+    sim's first joystick frame (negative: before the sim was up): a stall there is start-up, not motion."""
+    sim_t0 = next((r.t for r in dump if r.fid == ID_BJM1), gw[0].t)
+    ts = [r.t for r in gw if r.fid == ID_VALVES[0]]
+    gaps = sorted(((b - a, a) for a, b in zip(ts, ts[1:])), reverse=True)[:n]
+    return [{"gap_ms": round(g * 1e3, 1), "at_s": round(a - sim_t0, 2)} for g, a in gaps]
+
+
 def test_periods_hold(approach, figures):
     """Valve setpoints (sent by the loop) every 10 ms; status/counters/DM1 (kernel BCM) at exact periods."""
     dump = approach["dump"]
@@ -172,6 +182,7 @@ def test_periods_hold(approach, figures):
     span = sets[-1][0] - sets[0][0]
     res = {"valve_boom_ms": valve, "status_ms_bcm": status, "counters_ms_bcm": counters, "dm1_ms_bcm": dm1,
            "valve_sets_per_s": round((len(sets) - 1) / span, 2), "gateway_loop": approach["loop"],
+           "longest_setpoint_gaps": _longest_gaps(dump, gw),
            "bus_frames_per_s": round(len(dump) / (dump[-1].t - dump[0].t), 1)}
     # The kernel's timer holds the period to a few µs; a loop-sent frame (sd 0.3-1 ms) would miss this often.
     # The share, not the max: now and then the one-vCPU guest as a whole stalls for tens of ms (seen once: a
