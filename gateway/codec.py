@@ -1,5 +1,9 @@
 """Encode and decode the gateway's CAN frames (dbc/lp19_gateway.dbc) and classify every received frame.
 
+The database facade over its parts: the wire codes (gateway.protocol), the CRC and counters
+(gateway.integrity), the decoded frame types (gateway.frames) and the bit-field layouts (gateway.layout); their
+names are re-exported here.
+
 ``GatewayDatabase`` owns the cantools database and the configured source addresses; ``decode`` turns any frame
 into a typed result and never raises, the ``encode_*`` methods validate their arguments (ValueError naming the
 signal) and return ``Frame(arbitration_id, data)``. Pure code: no bus, no clock, no module state that changes.
@@ -19,7 +23,6 @@ from cantools.database.can import Message
 
 from dbc import DBC_PATH
 from gateway import actuators
-from gateway.actuators import ACTUATORS
 from gateway.kinematics.modes import Mode as UnfavourableFlag
 from gateway.kinematics.modes import Recommendation
 from gateway.j1939 import (
@@ -34,7 +37,33 @@ from gateway.j1939 import (
     parse_id,
     pgn_bytes,
 )
-from gateway.safety import State
+from gateway.frames import Decoded, JoystickFrame, OtherFrame, Rejected, SensorFrame, ValveFrame
+from gateway.integrity import CounterCheck, CounterResult, crc8_j1850, crc8_update, frame_crc
+from gateway.layout import RawLayout
+from gateway.protocol import (
+    BUTTON_SIGNALS,
+    CGD_NOT_AVAILABLE,
+    CGD_SPEED_M_S,
+    COUNTER_MODULO,
+    COUNTER_SATURATION,
+    COUNTER_SIGNALS,
+    JOYSTICK_ERROR,
+    JOYSTICK_FULL,
+    JOYSTICK_NOT_AVAILABLE,
+    PGN_MASK_ID,
+    ROD_NOT_AVAILABLE,
+    SENSOR_MESSAGES,
+    UNFAV_SIGNALS,
+    VALVE_MESSAGES,
+    ActiveMode,
+    ButtonState,
+    CylinderIndex,
+    RejectReason,
+    SensorStatus,
+    SpeedMode,
+    State,
+    ValveState,
+)
 
 __all__ = [
     "ActiveMode", "ButtonState", "CounterCheck", "CounterResult", "CylinderIndex", "Decoded", "Dtc", "Frame",
@@ -43,292 +72,11 @@ __all__ = [
     "CGD_SPEED_M_S", "COUNTER_SATURATION", "COUNTER_SIGNALS", "UNFAV_SIGNALS", "crc8_j1850", "frame_crc",
 ]
 
-PGN_MASK_ID: int = 0x1FFFFF00
-"""Id bits a receiver matches on: priority and PGN (with PS), everything but the source address."""
-JOYSTICK_FULL: int = 1000
-"""BJM1 raw position at full deflection."""
-JOYSTICK_ERROR: int = 1022
-"""BJM1 raw position meaning error."""
-JOYSTICK_NOT_AVAILABLE: int = 1023
-"""BJM1 raw position meaning not available."""
-ROD_NOT_AVAILABLE: int = 0xFFFF
-"""Raw rod extension meaning not available."""
-CGD_NOT_AVAILABLE: int = -0x8000
-"""Raw CGD coordinate meaning no estimate."""
-COUNTER_SATURATION: int = 250
-"""GatewayCounters bytes stop at this value (J1939 keeps 251..255 for error/not available)."""
-COUNTER_MODULO: int = 16
-"""Rolling counters are 4 bits."""
-
-
-CylinderIndex = enum.IntEnum("CylinderIndex", [(a.name.upper(), i) for i, a in enumerate(ACTUATORS)],
-                             module=__name__)
-CylinderIndex.__doc__ = "Cylinder / valve section index (gateway.actuators order), also the order of sensor_sas."
-
-
-class RejectReason(enum.IntEnum):
-    """Why a frame was ignored; the value is its byte in GatewayCounters (decode produces all but BAD_COUNTER)."""
-
-    UNKNOWN_ID = 0
-    OTHER_SOURCE = 1
-    WRONG_LENGTH = 2
-    BAD_CHECKSUM = 3
-    BAD_COUNTER = 4
-    OUT_OF_RANGE = 5
-    NOT_AVAILABLE = 6
-    INCONSISTENT = 7
-
-
-class SensorStatus(enum.IntEnum):
-    """Cylinder position sensor status field."""
-
-    OK = 0
-    DEGRADED = 1
-    ERROR = 2
-    NOT_AVAILABLE = 3
-
-
-class ValveState(enum.IntEnum):
-    """Valve section state as in the ISOBUS Auxiliary Valve Command."""
-
-    BLOCK = 0
-    EXTEND = 1
-    RETRACT = 2
-    FLOAT = 3
-
-
-class ButtonState(enum.IntEnum):
-    """BJM1 2-bit button state."""
-
-    RELEASED = 0
-    PRESSED = 1
-    ERROR = 2
-    NOT_AVAILABLE = 3
-
-
-class ActiveMode(enum.IntEnum):
-    """Control mode: coordinated crane-tip (CGD) control or manual per-cylinder control."""
-
-    COORDINATED = 0
-    MANUAL = 1
-
-
-class SpeedMode(enum.IntEnum):
-    """Hydraulic speed mode; CGD_SPEED_M_S gives the representative CGD speed of each."""
-
-    STANDARD = 0
-    DIVERTER = 1
-
-
-CGD_SPEED_M_S: Mapping[SpeedMode, float] = {SpeedMode.STANDARD: 0.39, SpeedMode.DIVERTER: 0.67}
-"""Representative CGD speed of each speed mode (paper: without / with diverter)."""
-
-
-UNFAV_SIGNALS: tuple[str, ...] = (
-    "UnfavRodAccel", "UnfavRodJerk", "UnfavMaxReach", "UnfavMinReach",
-    "UnfavStrokeEnd", "UnfavPumpFlow", "UnfavSingularity", "UnfavVelocityRatio",
-)
-"""GatewayStatus 1-bit signal names in UnfavourableFlag bit order."""
-
-
-COUNTER_SIGNALS: tuple[str, ...] = (
-    "UnknownIdCount", "OtherSourceCount", "WrongLengthCount", "BadChecksumCount",
-    "BadCounterCount", "OutOfRangeCount", "NotAvailableCount", "InconsistentCount",
-)
-"""GatewayCounters signal names indexed by RejectReason."""
-
-BUTTON_SIGNALS: tuple[str, ...] = tuple(f"Button{n}" for n in range(1, 13))
-"""BJM1 button signal names in J1939 button order."""
-
-SENSOR_MESSAGES: tuple[str, ...] = actuators.SENSOR_MESSAGES
-"""DBC message names indexed by CylinderIndex."""
-VALVE_MESSAGES: tuple[str, ...] = actuators.VALVE_MESSAGES
-"""DBC message names indexed by CylinderIndex."""
-
-
-def _make_crc8_table(poly: int) -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        reg = byte
-        for _ in range(8):
-            reg = ((reg << 1) ^ poly) & 0xFF if reg & 0x80 else (reg << 1) & 0xFF
-        table.append(reg)
-    return tuple(table)
-
-
-_CRC8_TABLE: tuple[int, ...] = _make_crc8_table(0x1D)
-
-
-def _crc8_update(reg: int, data: bytes) -> int:
-    table = _CRC8_TABLE
-    for byte in data:
-        reg = table[reg ^ byte]
-    return reg
-
-
-def crc8_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, no reflection); b"123456789" gives 0x4B."""
-    return _crc8_update(0xFF, data) ^ 0xFF
-
-
-def frame_crc(pgn: int, data: bytes) -> int:
-    """Checksum byte of a sensor/valve frame: CRC-8 J1850 over the PGN as 3 LE bytes, then data bytes 0..6."""
-    return crc8_j1850(pgn_bytes(pgn) + bytes(data[:7]))
-
-
-class CounterResult(enum.Enum):
-    """Outcome of one rolling-counter check."""
-
-    OK = "ok"
-    FIRST = "first"
-    REPEAT = "repeat"
-    JUMP = "jump"
-
-
-@dataclass(slots=True)
-class CounterCheck:
-    """Rolling-counter state of one message stream: +1 (mod 16) is OK, same value a replay, any other step a jump."""
-
-    modulo: int = COUNTER_MODULO
-    last: int | None = None
-
-    def check(self, counter: int) -> CounterResult:
-        """Classify ``counter`` against the previous one and remember it (a jump resynchronises)."""
-        if not 0 <= counter < self.modulo:
-            raise ValueError(f"counter {counter} outside 0..{self.modulo - 1}")
-        last, self.last = self.last, counter
-        if last is None:
-            return CounterResult.FIRST
-        step = (counter - last) % self.modulo
-        if step == 1:
-            return CounterResult.OK
-        if step == 0:
-            return CounterResult.REPEAT
-        return CounterResult.JUMP
-
-    def reset(self) -> None:
-        """Forget the last counter, e.g. after a timeout, so the next frame counts as FIRST."""
-        self.last = None
-
-
-@dataclass(frozen=True, slots=True)
-class JoystickFrame:
-    """A decoded BJM1: x, y in -1..+1 (0.0 when not valid), raw positions, validity with reason, 12 button states."""
-
-    x: float
-    y: float
-    x_raw: int
-    y_raw: int
-    valid: bool
-    reason: RejectReason | None
-    detail: str
-    neutral: bool
-    buttons: tuple[int, ...]
-    x_detent: int
-    y_detent: int
-
-    def pressed(self, n: int) -> bool:
-        """True if button ``n`` (1..12, J1939 numbering) reports pressed (01)."""
-        if not 1 <= n <= len(self.buttons):
-            raise ValueError(f"button {n} outside 1..{len(self.buttons)}")
-        return self.buttons[n - 1] == ButtonState.PRESSED
-
-
-@dataclass(frozen=True, slots=True)
-class SensorFrame:
-    """A decoded, checksum-valid cylinder position: rod extension in metres, status OK or DEGRADED, counter."""
-
-    cylinder: CylinderIndex
-    rod_m: float
-    status: SensorStatus
-    counter: int
-
-
-@dataclass(frozen=True, slots=True)
-class ValveFrame:
-    """A decoded, checksum-valid valve setpoint (what the valve controller / simulator receives)."""
-
-    section: CylinderIndex
-    spool_permille: int
-    state: ValveState
-    failsafe: bool
-    counter: int
-
-
-@dataclass(frozen=True, slots=True)
-class OtherFrame:
-    """Any other DBC message from its expected sender (status, counters, DM1, TP): physical signal values."""
-
-    message_name: str
-    signals: dict[str, float | int]
-
-
-@dataclass(frozen=True, slots=True)
-class Rejected:
-    """A frame the gateway must ignore, why, and of which message (None when the id is unknown)."""
-
-    reason: RejectReason
-    message_name: str | None
-    detail: str
-
-
-Decoded = JoystickFrame | SensorFrame | ValveFrame | OtherFrame | Rejected
-"""Everything ``GatewayDatabase.decode`` returns."""
-
-
 class _Kind(enum.Enum):
     JOYSTICK = "joystick"
     SENSOR = "sensor"
     VALVE = "valve"
     OTHER = "other"
-
-
-@dataclass(frozen=True, slots=True)
-class RawLayout:
-    """A DBC message's integer signals as bit fields of the payload read as one little-endian integer.
-
-    Built from the cantools message at load (the DBC stays the one definition); packing a frame is then a
-    few shifts instead of cantools' per-frame encode/decode, with the same raw values and the
-    same padding (unused bits set from the message's unused-bit pattern, as cantools' ``padding=True``).
-    """
-
-    fields: tuple[tuple[str, int, int, int], ...]
-    """(signal name, shift, mask, sign bit or 0 when unsigned) per signal, in the DBC's order."""
-    fill: int
-    """The unused bits, already set to the message's unused-bit pattern."""
-    length: int
-
-    @classmethod
-    def of(cls, message: Message) -> RawLayout:
-        """The layout of a message with little-endian integer signals only; ValueError for anything else."""
-        fields = []
-        used = 0
-        for sig in message.signals:
-            if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
-                raise ValueError(f"{message.name}.{sig.name}: only little-endian, integer, non-multiplexed "
-                                 f"signals have a RawLayout")
-            mask = (1 << sig.length) - 1
-            fields.append((sig.name, sig.start, mask, 1 << (sig.length - 1) if sig.is_signed else 0))
-            used |= mask << sig.start
-        pattern = int.from_bytes(bytes([message.unused_bit_pattern]) * message.length, "little")
-        return cls(tuple(fields), pattern & ~used & ((1 << 8 * message.length) - 1), message.length)
-
-    def decode(self, payload: bytes) -> dict[str, int]:
-        """Raw signal values of a payload of the message's length (cantools ``decode(scaling=False)``)."""
-        bits = int.from_bytes(payload, "little")
-        raw = {}
-        for name, shift, mask, sign in self.fields:
-            value = (bits >> shift) & mask
-            raw[name] = value - (sign << 1) if value & sign else value
-        return raw
-
-    def encode(self, raw: Mapping[str, int]) -> bytes:
-        """Payload of raw signal values, each masked to its width (cantools ``encode(scaling=False,
-        padding=True, strict=False)``); KeyError for a missing signal."""
-        bits = self.fill
-        for name, shift, mask, _ in self.fields:
-            bits |= (raw[name] & mask) << shift
-        return bits.to_bytes(self.length, "little")
 
 
 @dataclass(frozen=True, slots=True)
@@ -396,7 +144,7 @@ class GatewayDatabase:
             pgn = parse_id(message.frame_id).pgn
             entry = _Entry(
                 message=message, kind=kind, index=index, sa=sa,
-                crc_seed=_crc8_update(0xFF, pgn_bytes(pgn)), layout=RawLayout.of(message),
+                crc_seed=crc8_update(0xFF, pgn_bytes(pgn)), layout=RawLayout.of(message),
                 arbitration_id=(message.frame_id & PGN_MASK_ID) | sa, raw_limits=_raw_limits(message),
             )
             self._by_key[message.frame_id & PGN_MASK_ID] = entry
@@ -436,7 +184,7 @@ class GatewayDatabase:
         if entry.kind is _Kind.JOYSTICK:
             return self._decode_joystick(entry, payload)
         if entry.kind in (_Kind.SENSOR, _Kind.VALVE):
-            expected = _crc8_update(entry.crc_seed, payload[:7]) ^ 0xFF
+            expected = crc8_update(entry.crc_seed, payload[:7]) ^ 0xFF
             if payload[7] != expected:
                 return Rejected(RejectReason.BAD_CHECKSUM, name, f"crc {payload[7]:#04x}, expected {expected:#04x}")
             raw = entry.layout.decode(payload)
@@ -530,7 +278,7 @@ class GatewayDatabase:
     def _encode_sealed(entry: _Entry, raw: dict[str, int]) -> Frame:
         raw["Crc"] = 0
         head = entry.layout.encode(raw)[:7]
-        return Frame(entry.arbitration_id, head + bytes((_crc8_update(entry.crc_seed, head) ^ 0xFF,)))
+        return Frame(entry.arbitration_id, head + bytes((crc8_update(entry.crc_seed, head) ^ 0xFF,)))
 
     def encode_valve(
         self, section: int, spool_permille: float, state: ValveState, failsafe: bool, counter: int,

@@ -14,6 +14,7 @@ from enum import Enum, IntEnum
 from typing import Mapping
 
 from gateway.actuators import ACTUATORS
+from gateway.protocol import State
 from gateway.estimator import EstimatorConfig
 from gateway.j1939 import Lamps
 from gateway.kinematics.modes import Recommendation
@@ -22,16 +23,6 @@ SPN_PROPRIETARY_MIN = 520192
 SPN_PROPRIETARY_MAX = 524287
 OCCURRENCE_COUNT_MAX = 126
 """J1939 occurrence counts are 7 bits; 127 means 'not available'."""
-
-
-class State(IntEnum):
-    """Supervisor state; GatewayStatus carries it (signal GatewayState) as these values."""
-
-    INIT = 0
-    WAIT_NEUTRAL = 1
-    READY = 2
-    ACTIVE = 3
-    FAULT = 4
 
 
 Source = IntEnum("Source", [("JOYSTICK", 0), *((a.name.upper(), i + 1) for i, a in enumerate(ACTUATORS))],

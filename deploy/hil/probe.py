@@ -32,9 +32,9 @@ TIMER_CYCLES = 300
 PINGS = 1000
 SYSCALLS = 20000
 
-TIMER_LATE_P99_LIMIT_MS = 1.0
-"""10 % of the gateway's 10 ms cycle: later than this, the loop's setpoint period and the kernel-timed status
-(>= 99 % of periods within 0.5 ms, test_hil_approach) cannot hold."""
+TIMER_LATE_P99_LIMIT_MS = 2.0
+"""A fifth of the gateway's 10 ms cycle: the rest is the gateway's processing (p99 1.7 ms on this bench,
+docs/performance.md) and the sim's step, so the loop keeps its period without overruns."""
 TIMER_LATE_MAX_LIMIT_MS = 30.0
 """Half the 60 ms joystick timeout (3 missed 20 ms BJM1 periods): a stall this long alone trips a timeout."""
 FRAMES_PER_S_LIMIT = 2000.0

@@ -73,10 +73,12 @@ def _hil_figures_file(request):
         import json
 
         host = os.environ.get("LP19_HIL_HOST_SCHED_FIGURES", "")
+        check = os.environ.get("LP19_HIL_CHECK_FIGURES", "").strip()
         start_figures_file({"kernel": platform.release(), "machine": platform.machine(),
                             "guest": in_bench_guest(), "cpus": os.cpu_count(),
                             "host_sched": os.environ.get("LP19_HIL_HOST_SCHED_CHOSEN"),
                             "host_sched_calibration": json.loads(host) if host.startswith("{") else None,
+                            "bench_health_at_start": json.loads(check) if check.startswith("{") else None,
                             "started": _time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     yield
 
