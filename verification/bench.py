@@ -15,12 +15,10 @@ import json
 import math
 import sys
 import time
-import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-import can
 import numpy as np
 
 from gateway.config import GatewayConfig
@@ -29,12 +27,13 @@ from gateway.kinematics import load_machine, motion
 from gateway.kinematics.geometry import CYLINDER_NAMES, Machine
 from gateway.runtime import FrameLog
 
+from .rig import SIM_STEP_S, Lockstep
+
 SESSIONS: dict[str, tuple[str, str]] = {
     "approach-standard": ("approach", "standard"),
     "approach-diverter": ("approach-diverter", "diverter"),
     "manual-standard": ("manual", "standard"),
 }
-SIM_STEP_S = 0.002
 ARRIVE_TOL_M = 0.01
 
 
@@ -69,20 +68,6 @@ class SessionResult:
         return {k: v for k, v in self.__dict__.items() if k != "trace"}
 
 
-def _drain(bus: can.BusABC) -> list[tuple[int, bytes, bool]]:
-    frames = []
-    while True:
-        msg = bus.recv(timeout=0.0)
-        if msg is None:
-            return frames
-        frames.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
-
-
-def _send(bus: can.BusABC, frames: list) -> None:
-    for f in frames:
-        bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=True))
-
-
 def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
     """The kinematic layer's prediction: an S-curve over the reach range with the coordinator's limits."""
     c = config.coordination
@@ -102,32 +87,25 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
     config = replace(GatewayConfig(), speed_mode=speed_mode)
     core = GatewayCore(config, machine)
     node = build_node(scenario, machine=machine, seed=seed, trace_period_s=0.01)
-    channel = f"lp19-bench-{uuid.uuid4().hex[:8]}"
-    gw_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    sim_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    rig = Lockstep(core, node, sim_step_s=SIM_STEP_S, name="lp19-bench")
     log = FrameLog(log_path, channel="vcan0") if log_path is not None else None
-    per_cycle = max(1, round(config.loop.cycle_s / SIM_STEP_S))
     rec: dict[str, list] = {k: [] for k in ("t", "state", "spool", "cap", "reach_cap", "flags", "x", "y")}
     gw_rx = gw_tx = 0
     seen_faults: set[str] = set()
     start_wall = time.monotonic()
-    tick = 0
     next_progress = 0.0
     try:
         while True:
-            t = tick * SIM_STEP_S
+            t = rig.t
             if t > max_duration_s or node.operator_state.phase == "done":
                 break
             if clock == "real":
                 pause = start_wall + t - time.monotonic()
                 if pause > 0:
                     time.sleep(pause)
-            sim_in = _drain(sim_bus)
-            _send(sim_bus, node.step(t, [(i, d) for i, d, _ in sim_in]))
-            if tick % per_cycle == 0:
-                frames = _drain(gw_bus)
-                out = core.step(t, frames)
-                _send(gw_bus, out)
+            rig.sim()
+            if rig.gateway_due:
+                frames, out = rig.gateway()
                 gw_rx += len(frames)
                 gw_tx += len(out)
                 if log is not None:
@@ -151,14 +129,12 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
                 progress(f"[{name}] t={t:5.1f} s  CGD x={p.cgd_x_m:5.2f} m y={p.cgd_y_m:+.3f} m  "
                          f"gateway {core.report.state.name if core.report else '-'}  "
                          f"operator {node.operator_state.phase}")
-            tick += 1
+            rig.advance()
     finally:
-        gw_bus.shutdown()
-        sim_bus.shutdown()
+        rig.close()
         if log is not None:
             log.close()
-    return _measure(name, scenario, speed_mode, machine, config, core, node, rec, gw_rx, gw_tx, tick * SIM_STEP_S,
-                    seen_faults)
+    return _measure(name, scenario, speed_mode, machine, config, core, node, rec, gw_rx, gw_tx, rig.t, seen_faults)
 
 
 def _measure(name: str, scenario: str, speed_mode: str, machine: Machine, config: GatewayConfig,

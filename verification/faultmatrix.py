@@ -45,9 +45,10 @@ from gateway.j1939 import Frame, read_dm1s
 from gateway.kinematics import load_machine
 from gateway.kinematics.geometry import Machine
 
+from .rig import SIM_STEP_S, Lockstep, drain
+
 ROOT = Path(__file__).resolve().parent.parent
 DOC_PATH = ROOT / "docs" / "fault_matrix.md"
-SIM_STEP_S = 0.002
 INJECT_AT_S = 2.0
 """When every fault starts: the CGD is moving forward by then (forward push starts at about 0.6 s)."""
 WINDOW_S = 0.3
@@ -273,15 +274,6 @@ class Recorded:
     stderr: str = ""
 
 
-def _drain(bus: can.BusABC) -> list[can.Message]:
-    out = []
-    while True:
-        m = bus.recv(timeout=0.0)
-        if m is None:
-            return out
-        out.append(m)
-
-
 def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recorded:
     """One lock-step session on the virtual bus (or the config check) for a case."""
     from sim.faults import parse_fault
@@ -297,25 +289,18 @@ def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recor
     node.operator = RecoveringOperator(max_reach_m=machine.approach.max_reach_m,
                                        return_x_m=machine.approach.min_reach_m, **case.operator)
     node.operator_state = node.operator.start()
-    channel = f"lp19-fm-{uuid.uuid4().hex[:8]}"
-    buses = [can.Bus(interface="virtual", channel=channel, ignore_config=True) for _ in range(3)]
-    gw_bus, sim_bus, x_bus = buses
+    rig = Lockstep(core, node, sim_step_s=SIM_STEP_S, name="lp19-fm", observer=True)
     rec = Recorded()
-    per_cycle = round(config.loop.cycle_s / SIM_STEP_S)
     flood_bits = 0.0
     gateway_alive = True
-    tick = 0
     affected_before = sum(node.injector_state.affected)
     try:
         while True:
-            t = tick * SIM_STEP_S
+            t = rig.t
             if t > MAX_SESSION_S or node.operator_state.phase == "done":
                 break
-            sim_in = [(m.arbitration_id, bytes(m.data)) for m in _drain(sim_bus)]
-            used_bits = sum(frame_bits(len(d)) for i, d in sim_in if i != FLOOD_ID)   # the gateway's last step
-            out = node.step(t, sim_in)
-            for f in out:
-                sim_bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=True))
+            sim_in, out = rig.sim()
+            used_bits = sum(frame_bits(len(d)) for i, d, _ in sim_in if i != FLOOD_ID)   # the gateway's last step
             if rec.fault_t_s is None and case.sim_faults and sum(node.injector_state.affected) > affected_before:
                 rec.fault_t_s = t
             if case.special == "flood" and INJECT_AT_S <= t < INJECT_AT_S + WINDOW_S:
@@ -323,7 +308,7 @@ def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recor
                 flood_bits += BUS_BITRATE * SIM_STEP_S - used_bits - sum(frame_bits(len(f.data)) for f in out)
                 while flood_bits >= frame_bits(8):
                     flood_bits -= frame_bits(8)
-                    x_bus.send(can.Message(arbitration_id=FLOOD_ID, data=bytes(8), is_extended_id=True))
+                    rig.inject([Frame(FLOOD_ID, bytes(8))])
                     rec.frames.append((t, FLOOD_ID, bytes(8), "x"))
                     if rec.fault_t_s is None:
                         rec.fault_t_s = t
@@ -332,30 +317,26 @@ def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recor
                 rec.fault_t_s = t
             if case.special == "kill" and not gateway_alive and t >= INJECT_AT_S + 1.0 - 1e-9:
                 gateway_alive = True                          # restart: a fresh process, fresh state
-                core = GatewayCore(config, machine)
-                _drain(gw_bus)
+                rig.core = GatewayCore(config, machine)
+                drain(rig.gw_bus)
                 rec.marks["restart"] = t
-            if tick % per_cycle == 0 and gateway_alive:
-                frames = [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in _drain(gw_bus)]
+            if rig.gateway_due and gateway_alive:
+                frames, _ = rig.gateway()
                 if case.special == "flood":
-                    frames_in = len(frames)
-                    rec.counters["max_frames_per_cycle"] = max(rec.counters.get("max_frames_per_cycle", 0), frames_in)
-                gw_out = core.step(t, frames)
-                for f in gw_out:
-                    gw_bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=True))
-                rec.states.append((t, int(core.report.state)))
-            elif tick % per_cycle == 0:
-                _drain(gw_bus)
-            for m in _drain(x_bus):
-                sender = "gw" if (m.arbitration_id & 0xFF) == config.addresses.gateway_sa else "sim"
-                rec.frames.append((t, m.arbitration_id, bytes(m.data), sender))
+                    rec.counters["max_frames_per_cycle"] = max(rec.counters.get("max_frames_per_cycle", 0),
+                                                               len(frames))
+                rec.states.append((t, int(rig.core.report.state)))
+            elif rig.gateway_due:
+                drain(rig.gw_bus)                             # a dead gateway reads nothing
+            for i, d, _ in rig.observe():
+                sender = "gw" if (i & 0xFF) == config.addresses.gateway_sa else "sim"
+                rec.frames.append((t, i, d, sender))
             rec.sim_spools.append((t, node.spools))
-            tick += 1
+            rig.advance()
     finally:
-        for b in buses:
-            b.shutdown()
+        rig.close()
     rec.marks.update({n: v for n, v in node.operator_state.marks})
-    rec.counters.update({r.name: n for r, n in core.counters.items() if n})
+    rec.counters.update({r.name: n for r, n in rig.core.counters.items() if n})
     if case.special == "let_go":
         rec.fault_t_s = first_joystick_change(rec, lambda j: not j.pressed(1), after=INJECT_AT_S - 0.05)
     if case.special == "startup":
@@ -381,7 +362,7 @@ def run_bad_config_virtual() -> Recorded:
             rec.exit_code = cli.main(["run", "--config", str(bad), "--interface", "virtual", "--channel", channel,
                                       "--duration", "0.2", "--quiet"])
         rec.stderr = err.getvalue().replace(str(bad), "bad.toml")
-    rec.frames = [(0.0, m.arbitration_id, bytes(m.data), "gw") for m in _drain(listener)]
+    rec.frames = [(0.0, i, d, "gw") for i, d, _ in drain(listener)]
     listener.shutdown()
     return rec
 

@@ -10,7 +10,9 @@ Standard library only (it runs before the venv matters). It measures what the HI
   process (as the gateway runs) while a SCHED_OTHER guest process computes without syscalls beside it (the
   host set-up where UML's kernel process cannot take the CPU back from it shows here as a stall);
 * ``frames_per_s`` / ``rtt_p99_ms``: frames per second between two guest processes on the vcan interface,
-  ping-pong (each frame one send, one receive wake-up), and the round trip's p99.
+  ping-pong (each frame one send, one receive wake-up), and the round trip's p99;
+* ``bcm_within_0.5ms`` / ``bcm_dev_p99_ms``: the kernel broadcast manager's cyclic frame (how the gateway sends
+  its status) every 5 ms, by kernel timestamps: the share of periods within 0.5 ms, and the p99 error.
 
 ``health()`` judges the figures against thresholds taken from the bench's own timing (module constants). The
 exit code is 0 when the probe ran (healthy or not: the caller judges), 1 when it could not run.
@@ -39,6 +41,9 @@ TIMER_LATE_MAX_LIMIT_MS = 30.0
 """Half the 60 ms joystick timeout (3 missed 20 ms BJM1 periods): a stall this long alone trips a timeout."""
 FRAMES_PER_S_LIMIT = 2000.0
 """Three times the approach's bus load (640 frames/s: setpoints, status, sensors, joystick) between processes."""
+
+BCM_SHARE_LIMIT = 0.99
+"""What the HIL test asks of the status frame (>= 99 % of the periods within 0.5 ms; 100 ms period there)."""
 
 _CAN_FMT = "=IB3x8s"
 
@@ -129,6 +134,53 @@ def measure_pingpong(channel: str, n: int = PINGS) -> dict[str, float]:
     return {"frames_per_s": 2 * n / span, "rtt_p50_ms": rtt[n // 2], "rtt_p99_ms": rtt[int(n * 0.99) - 1]}
 
 
+SO_TIMESTAMPNS = 35
+"""Linux: kernel receive time of each frame as ancillary data (struct timespec)."""
+BCM_PERIOD_S = 0.005
+BCM_FRAMES = 300
+BCM_TOL_MS = 0.5
+"""test_hil_approach asks >= 99 % of the kernel-timed (BCM) status periods within 0.5 ms of nominal."""
+
+
+def measure_bcm(channel: str, n: int = BCM_FRAMES, period_s: float = BCM_PERIOD_S) -> dict[str, float]:
+    """The kernel broadcast manager's timer as the gateway's status frames use it: a cyclic frame every period_s,
+    received with kernel timestamps (the receiving process's own wake-ups do not enter), while a SCHED_OTHER guest
+    process computes beside it."""
+    can_id = 0x18FFF003 | socket.CAN_EFF_FLAG
+    rx = _can_socket(channel)
+    exact = 0x1FFFFFFF | socket.CAN_EFF_FLAG
+    rx.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", can_id, exact))
+    rx.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    bcm = socket.socket(socket.AF_CAN, socket.SOCK_DGRAM, socket.CAN_BCM)
+    bcm.connect((channel,))
+    usec = round(period_s * 1e6)
+    head = struct.pack("@3I4l2I0q", 1, 0x0001 | 0x0002, 0, 0, 0, usec // 1_000_000, usec % 1_000_000, can_id, 1)
+    spinner = os.fork()
+    if spinner == 0:
+        deadline = time.monotonic() + n * period_s + 2.0
+        while time.monotonic() < deadline:
+            for _ in range(200_000):
+                pass
+        os._exit(0)
+    stamps: list[float] = []
+    try:
+        bcm.send(head + struct.pack(_CAN_FMT, can_id, 8, bytes(8)))  # TX_SETUP, SETTIMER | STARTTIMER
+        while len(stamps) < n + 1:
+            _, anc, _, _ = rx.recvmsg(16, 64)
+            for level, kind, data in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                    sec, nsec = struct.unpack("@2l", data[:16])
+                    stamps.append(sec + nsec * 1e-9)
+    finally:
+        bcm.close()
+        rx.close()
+        os.kill(spinner, 9)
+        os.waitpid(spinner, 0)
+    dev = sorted(abs((b - a) - period_s) * 1e3 for a, b in zip(stamps, stamps[1:]))
+    return {"bcm_within_0.5ms": sum(d <= BCM_TOL_MS for d in dev) / len(dev),
+            "bcm_dev_p99_ms": dev[int(len(dev) * 0.99) - 1]}
+
+
 def health(fig: dict[str, float]) -> list[str]:
     """What is too slow for the bench, each with its figure and limit; [] when the guest can hold the bench."""
     bad = []
@@ -136,14 +188,18 @@ def health(fig: dict[str, float]) -> list[str]:
         bad.append(f"timer lateness p99 {fig['timer_late_p99_ms']:.2f} ms > {TIMER_LATE_P99_LIMIT_MS} ms")
     if fig["timer_late_max_ms"] > TIMER_LATE_MAX_LIMIT_MS:
         bad.append(f"timer lateness max {fig['timer_late_max_ms']:.1f} ms > {TIMER_LATE_MAX_LIMIT_MS} ms")
+    if fig["bcm_within_0.5ms"] < BCM_SHARE_LIMIT:
+        bad.append(f"kernel-timed frames: {fig['bcm_within_0.5ms']:.1%} of periods within {BCM_TOL_MS} ms "
+                   f"< {BCM_SHARE_LIMIT:.1%}")
     if fig["frames_per_s"] < FRAMES_PER_S_LIMIT:
         bad.append(f"{fig['frames_per_s']:.0f} frames/s between processes < {FRAMES_PER_S_LIMIT:.0f}")
     return bad
 
 
 def score(fig: dict[str, float]) -> float:
-    """Lower is better: the latencies one bench cycle adds up (a timer wake-up and a gateway-sim round trip)."""
-    return fig["timer_late_p99_ms"] + fig["rtt_p99_ms"]
+    """Lower is better: the latencies one bench cycle adds up (a timer wake-up and a gateway-sim round trip), and
+    the kernel timer's p99 error (the periodic frames' period)."""
+    return fig["timer_late_p99_ms"] + fig["rtt_p99_ms"] + fig["bcm_dev_p99_ms"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="one JSON line instead of text")
     args = ap.parse_args(argv)
     try:
-        fig = {"syscall_us": measure_syscall_us(), **measure_timer(), **measure_pingpong(args.channel)}
+        fig = {"syscall_us": measure_syscall_us(), **measure_timer(), **measure_pingpong(args.channel),
+               **measure_bcm(args.channel)}
     except OSError as exc:
         print(f"probe: cannot measure: {exc}", file=sys.stderr)
         return 1
