@@ -8,6 +8,7 @@ on stdout at the end. Exit 0 at the end (or on SIGTERM), 2 for bad arguments, 1 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import signal
@@ -29,6 +30,22 @@ MAX_RX_PER_STEP = 500
 """A flooded bus cannot hold a step back for ever: past its tick, at most this many frames are read."""
 LATE_STEPS_RESYNC = 20
 """When the loop falls this many steps behind (a stalled process), it skips ahead instead of catching up."""
+WARMUP_S = 1.0
+"""Sim time a throwaway node runs before the real-time loop, so that a step's code has run once (first calls page
+in code and data; in the UML bench guest each page fault is a host hand-over) before the first frame is due."""
+
+
+def _warm_up(args: argparse.Namespace, db: GatewayDatabase, step_s: float) -> None:
+    """Run a spare node of the scenario for WARMUP_S (no bus), then freeze the start-up heap out of the cyclic
+    collector, as the gateway does: the real-time loop's first seconds stay on time."""
+    spare = build_node(args.scenario, start_reach_m=args.start_reach, seed=args.seed,
+                       nominal_valves=args.nominal_valves, db=db, trace_period_s=0.01)
+    k = 0
+    while k * step_s < WARMUP_S:
+        spare.step(k * step_s, [])
+        k += 1
+    gc.collect()
+    gc.freeze()
 
 
 def _positive(kind: type, name: str):
@@ -108,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
     stop = {"flag": False}
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
     step_s = args.step_ms / 1000.0
+    _warm_up(args, db, step_s)
     send_errors = late_steps = 0
     try:
         t0 = time.monotonic()

@@ -114,14 +114,18 @@ def _sim_t0(frames: list[tuple[float, int, bytes]]) -> float:
     return next(t for t, i, _ in frames if (i & 0xFF) != GATEWAY_SA)
 
 
+def _dm1s_between(rec: fm.Recorded, t0: float, t1: float) -> list[tuple[float, list[tuple[int, int]]]]:
+    """Every DM1 with DTCs the gateway sent between t0 and t1: (time, [(SPN, FMI)])."""
+    out, t = [], t0
+    while (hit := fm.dm1_after(rec, t)) is not None and hit[0] <= t1:
+        out.append(hit)
+        t = hit[0] + 1e-6
+    return out
+
+
 def _dtcs_until(rec: fm.Recorded, t0: float, t1: float) -> set[tuple[int, int]]:
     """Every (SPN, FMI) in the gateway's DM1s between t0 and t1."""
-    seen: set[tuple[int, int]] = set()
-    t = t0
-    while (hit := fm.dm1_after(rec, t)) is not None and hit[0] <= t1:
-        seen.update(hit[1])
-        t = hit[0] + 1e-6
-    return seen
+    return {code for _, codes in _dm1s_between(rec, t0, t1) for code in codes}
 
 
 def _timeout_of_same_sensor(fault: Fault) -> tuple[int, int] | None:
@@ -222,7 +226,8 @@ def test_vcan_fault(vcan_channel, key):
     row.extra["moving_before_fault"] = len(moving)
     RESULTS[key] = _row_dict(row)
     assert moving, (f"{key}: the CGD was not moving in the 100 ms before the fault; before it: gateway states "
-                    f"{_state_changes(rec, fault_t)}, DM1 {fm.dm1_after(rec, 0.0)}")
+                    f"{_state_changes(rec, fault_t)}, DM1s {_dm1s_between(rec, 0.0, fault_t)}, operator push at "
+                    f"{forward:.3f} s, sim {summary.get('late_steps')} late steps")
     assert row.neutral_ms is not None, f"{key}: no neutral valve frame set after the fault"
     assert row.non_neutral == 0
     # In real time a reading rejected by the gate does not refresh the sensor's age, so after a jump or a burst
