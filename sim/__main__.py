@@ -19,7 +19,7 @@ from typing import Sequence
 import can
 import numpy as np
 
-from gateway.codec import VALVE_MESSAGES, GatewayDatabase
+from gateway.codec import VALVE_MESSAGES, GatewayDatabase, ValveState
 
 from .faults import FaultSpec, parse_fault
 from .node import STATUS_MESSAGE, SimNode
@@ -34,15 +34,25 @@ WARMUP_S = 1.0
 """Sim time a throwaway node runs before the real-time loop, so that a step's code has run once (first calls page
 in code and data; in the UML bench guest each page fault is a host hand-over) before the first frame is due."""
 
+WARMUP_SPOOL_PERMILLE = 200
+"""Past the valves' deadband (90 per mille), so the spare machine moves."""
+
 
 def _warm_up(args: argparse.Namespace, db: GatewayDatabase, step_s: float) -> None:
-    """Run a spare node of the scenario for WARMUP_S (no bus), then freeze the start-up heap out of the cyclic
-    collector, as the gateway does: the real-time loop's first seconds stay on time."""
+    """Run a spare node of the scenario for WARMUP_S (no bus) with small valve setpoints every 10 ms, so that the
+    receive, valve and motion code has run too, then freeze the start-up heap out of the cyclic collector, as
+    the gateway does: the real-time loop's first seconds, and the machine's first motion, stay on time."""
     spare = build_node(args.scenario, start_reach_m=args.start_reach, seed=args.seed,
                        nominal_valves=args.nominal_valves, db=db, trace_period_s=0.01)
+    per_setpoint = max(1, round(0.010 / step_s))
     k = 0
     while k * step_s < WARMUP_S:
-        spare.step(k * step_s, [])
+        counter = k // per_setpoint % 16
+        spool, state = (WARMUP_SPOOL_PERMILLE, ValveState.EXTEND) if k else (0, ValveState.BLOCK)  # neutral first
+        setpoints = [] if k % per_setpoint else [
+            (f.arbitration_id, f.data) for f in (db.encode_valve(i, spool, state, False, counter)
+                                                 for i in range(len(VALVE_MESSAGES)))]
+        spare.step(k * step_s, setpoints)
         k += 1
     gc.collect()
     gc.freeze()

@@ -139,6 +139,8 @@ class SimNode:
         self._last_s = 0.0
         self._sensor_tick = 0
         self._joystick_tick = 0
+        self.fault_anchor_s: float | None = None
+        """Where the fault clock (NodeConfig.fault_clock_phase) starts: a joystick tick's time; None before it."""
         self._next_trace_s = 0.0
 
     @property
@@ -175,6 +177,9 @@ class SimNode:
         if now_s + TIME_EPS_S >= self._tick_s(self._joystick_tick, cfg.joystick_period_s):
             self.operator_state, self.command = self.operator.step(self.operator_state, now_s, self.pose,
                                                                    self.gateway)
+            if (self.fault_anchor_s is None and cfg.fault_clock_phase is not None
+                    and mark_time(self.operator_state, cfg.fault_clock_phase) is not None):
+                self.fault_anchor_s = self._tick_s(self._joystick_tick, cfg.joystick_period_s)
             out.append(self.db.encode_joystick(self.command.x, self.command.y, buttons=dict(self.command.buttons)))
             self.stats.joystick_ticks += 1
             self._joystick_tick = self._next_tick(self._joystick_tick, cfg.joystick_period_s, now_s)
@@ -187,12 +192,12 @@ class SimNode:
         return out
 
     def _fault_clock_s(self, now_s: float) -> float:
-        """The time the fault specs are read on: node time, or time since the fault clock's phase began."""
-        phase = self.config.fault_clock_phase
-        if phase is None:
+        """The time the fault specs are read on: node time, or time since the joystick tick at which the fault
+        clock's phase began (the tick, not the late step that ran it: the faults stay on the frames' grid)."""
+        if self.config.fault_clock_phase is None:
             return now_s
-        began = mark_time(self.operator_state, phase)
-        return -math.inf if began is None else round(now_s - began, 9)  # 0.6 - 0.5 is not 0.1 in floats
+        anchor = self.fault_anchor_s
+        return -math.inf if anchor is None else round(now_s - anchor, 9)  # 0.6 - 0.5 is not 0.1 in floats
 
     def _is_status(self, arbitration_id: int) -> bool:
         return (arbitration_id & 0x1FFFFF00) == (self.db.ids[STATUS_MESSAGE] & 0x1FFFFF00)
@@ -241,4 +246,5 @@ class SimNode:
             "gateway_state": None if self.gateway is None else self.gateway.state.name,
             "gateway_mode": None if self.gateway is None else self.gateway.mode.name,
             "stats": asdict(self.stats),
+            "fault_clock_anchor_s": self.fault_anchor_s,
         }

@@ -504,6 +504,27 @@ def test_node_fault_clock_counts_from_a_phase(machine):
     assert all(any(f.arbitration_id == BOOM_ID for f in never.step(k * 0.01)) for k in range(100))
 
 
+def test_node_fault_clock_starts_on_the_tick_grid_when_the_phase_step_was_late(machine):
+    """A real-time loop runs the step that enters the phase late: the fault window still starts on the frames'
+    grid, so drop:boom:0.1:0.2 takes exactly the 10 sensor frames from the push's tick + 0.1 s on."""
+    def boom_times(late_at_s: float | None) -> tuple[list[float], float | None]:
+        node = build_node("approach", faults=[parse_fault("drop:boom:0.1:0.2")], fault_clock_phase="forward")
+        sent = []
+        for k in range(1500):
+            t = k * 0.001
+            if late_at_s is not None and abs(t - late_at_s) < 1e-9:
+                t += 0.0008  # this step ran 0.8 ms late
+            sent += [(k * 0.001, f.arbitration_id) for f in node.step(t)]
+        return [t for t, i in sent if i == BOOM_ID], node.fault_anchor_s
+
+    _, anchor = boom_times(None)
+    assert anchor is not None
+    boom, late_anchor = boom_times(anchor)
+    assert late_anchor == anchor
+    missing = [t for t in np.arange(0.0, 1.5, 0.01) if not any(abs(b - t) < 1e-6 for b in boom)]
+    assert len(missing) == 10 and abs(missing[0] - (anchor + 0.1)) < 1e-6, missing
+
+
 def test_node_step_is_cheap(machine):
     import time
     node = build_node("approach")

@@ -213,7 +213,7 @@ def test_vcan_fault(vcan_channel, key):
     frames = rec_bus.close()
     t0 = _sim_t0(frames)
     rec = _recorded(frames, t0)
-    forward = summary["phase_times"].get("forward")
+    forward = summary.get("fault_clock_anchor_s")
     assert forward is not None, f"{key}: the operator never pushed forward: {summary}"
     rec.fault_t_s = fault_t = forward + FAULT_AFTER_FORWARD_S
     row = fm.measure(case, rec)
