@@ -77,6 +77,7 @@ from sim import machine as mach  # noqa: E402
 from sim.node import NodeConfig, SimNode  # noqa: E402
 from sim.operators import GatewayView, JoystickCommand, OperatorState, _enter  # noqa: E402
 from sim.scenarios import pump_capacity_l_min  # noqa: E402
+from verification.rig import SIM_STEP_S, Lockstep  # noqa: E402
 
 # ----------------------------------------------------------------------------------------------- constants
 BITRATE = 250_000
@@ -243,32 +244,22 @@ def environment() -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------------- lock-step
 def record_lockstep(machine: Machine, cycles: int, cycle_s: float = NOMINAL_CYCLE_S,
                     progress: Callable[[str], None] | None = None) -> tuple[list, dict[str, Any]]:
-    """Run gateway + SimNode in lock-step (simulated clock, no bus) and record every cycle's inputs."""
+    """Run gateway + SimNode on the lock-step rig (simulated clock, no bus) and record every cycle's inputs."""
     core = GatewayCore(replace(GatewayConfig(), loop=replace(LoopConfig(), cycle_s=cycle_s)), machine)
     node = build_peer_node(machine)
-    sub = max(1, round(cycle_s / PEER_STEP_S))
+    rig = Lockstep(core, node, sim_step_s=min(SIM_STEP_S, cycle_s), bus=False)
     inputs: list[tuple[float, list[tuple[int, bytes, bool]]]] = []
-    to_node: list = []
-    pending: list[tuple[int, bytes, bool]] = []
     active = moving = 0
     xs = []
     for c in range(cycles):
         t0 = c * cycle_s
-        for k in range(sub):
-            t = t0 + k * cycle_s / sub
-            out = node.step(t, to_node)
-            to_node = []
-            pending.extend((f.arbitration_id, f.data, True) for f in out)
-            if k == 0:
-                frames, pending = pending, []
-                inputs.append((t0, frames))
-                tx = core.step(t0, frames)
-                to_node = [(f.arbitration_id, f.data) for f in tx]
-                r = core.report
-                active += r.state == State.ACTIVE
-                moving += any(abs(s) > 0 for s in r.spool_permille)
-                if c % 100 == 0:
-                    xs.append(node.pose.cgd_x_m)
+        frames, _ = rig.cycle()
+        inputs.append((t0, frames))
+        r = core.report
+        active += r.state == State.ACTIVE
+        moving += any(abs(s) > 0 for s in r.spool_permille)
+        if c % 100 == 0:
+            xs.append(node.pose.cgd_x_m)
         if progress is not None and c and c % 20000 == 0:
             progress(f"  recorded {c} cycles, t={t0:.0f} s, CGD x={node.pose.cgd_x_m:.2f} m, "
                      f"state {core.report.state.name}")

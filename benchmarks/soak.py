@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/soak.py --hours 8            # writes docs/soak.md
     .venv/bin/python benchmarks/soak.py --hours 0.1 --no-doc # quick look
 
-GatewayCore and SimNode in lock-step, directly (no python-can bus, for speed): each 10 ms cycle the SimNode
-steps with the valve frames the gateway sent in the previous cycle (the same Frame bytes a bus would carry)
-and the gateway steps with the frames the SimNode sent now. The SimNode trace is off (trace_period_s huge).
+GatewayCore and SimNode on the one lock-step rig (verification.rig.Lockstep without a bus, for speed: the same
+Frame bytes a bus would carry): the SimNode steps every 2 ms with the valve frames the gateway sent, and each
+10 ms the gateway steps with the frames the SimNode sent since its last cycle. The SimNode trace is off
+(trace_period_s huge).
 
 The operator (verification.faultmatrix.RecoveringOperator, cycling) repeats approach 3.8 -> 8.0 m and return;
 after a fault it does what the cab display asks (neutral, enable, enable) and goes back home. Between cycles
@@ -53,6 +54,7 @@ from gateway.safety import State  # noqa: E402
 from sim.faults import FaultInjector, FaultSpec  # noqa: E402
 from sim.operators import _enter  # noqa: E402
 from sim.scenarios import build_node  # noqa: E402
+from verification.rig import Lockstep  # noqa: E402
 
 CYCLE_S = 0.010
 CREEP_M = 0.0001
@@ -102,6 +104,7 @@ class Soak:
                                                 return_x_m=self.machine.approach.min_reach_m, resume_s=None,
                                                 cycle=True)
         self.node.operator_state = self.node.operator.start()
+        self.rig = Lockstep(self.core, self.node, bus=False)
         self.total = round(hours * 3600 / CYCLE_S)
         self.rng = random.Random(seed)
         self.sample_every = max(1, round(sample_min * 60 / CYCLE_S))
@@ -234,14 +237,11 @@ class Soak:
         self.wall0 = time.monotonic()
         self.cpu0 = time.process_time()
         self._sample(0)
-        to_sim: list[tuple[int, bytes]] = []
         valve_ids = {node.db.ids[n] for n in ("ValveBoomSetpoint", "ValveArmSetpoint", "ValveStandSetpoint")}
         k = 0
         while k < self.total and not self.stop:
             t = k * CYCLE_S
-            out = node.step(t, to_sim)
-            gw = self.core.step(t, [(f.arbitration_id, f.data, True) for f in out])
-            to_sim = [(f.arbitration_id, f.data) for f in gw]
+            _, gw = self.rig.cycle()
             valves = [f for f in gw if f.arbitration_id in valve_ids]
             if len(valves) != 3:
                 self.missed_valve_steps += 1
@@ -261,7 +261,7 @@ class Soak:
                     self.phase = "rest_creep"
                 elif t - self.cycle_start_k * CYCLE_S > STUCK_S:
                     self.stuck += 1
-                    self.core = GatewayCore(config, self.machine)
+                    self.core = self.rig.core = GatewayCore(config, self.machine)
                     node.operator_state = _enter(node.operator_state, "back", t)
                     self.cycle_start_k = k
             elif self.phase == "rest_creep":

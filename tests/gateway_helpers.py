@@ -1,12 +1,13 @@
-"""Shared helpers for the gateway-level tests: a lock-step rig around GatewayCore.step and frame utilities.
+"""Shared helpers for the gateway-level tests: the lock-step rig around GatewayCore.step and frame utilities.
 
 ``Rig`` puts one GatewayCore and one sim.node.SimNode (the simulated LP-19: sim.machine hydraulics, the
-valve controller, the noisy CRC-sealed sensors) on a simulated clock, one gateway cycle (10 ms) per call,
-with no bus in between: the sim's frames go straight into ``core.step`` and the gateway's frames straight
-back into the sim on the next cycle. The joystick is a ``StickOperator`` whose command the test sets; the
-SimNode sends it as BJM1 every 20 ms. A test injects faults with ``rig.tamper``, a function
-``(t, frames) -> frames`` applied to the frames the gateway receives each cycle, built from the helpers
-below (which encode with GatewayDatabase, so the frames are exactly as the DBC defines them).
+valve controller, the noisy CRC-sealed sensors) on the one lock-step rig of the verification layer
+(``verification.rig.Lockstep`` without a bus: the same 2 ms sim sub-step as the bench, the fault matrix, the
+soak and the latency benchmark), one gateway cycle (10 ms) per ``cycle()``. The joystick is a
+``StickOperator`` whose command the test sets; the SimNode sends it as BJM1 every 20 ms. A test injects faults
+with ``rig.tamper``, a function ``(t, frames) -> frames`` applied to the frames the gateway receives each
+cycle, built from the helpers below (which encode with GatewayDatabase, so the frames are exactly as the DBC
+defines them), or with sim fault specs on the node (``Rig(faults=...)``).
 
 Every cycle is recorded: ``rig.history`` holds (t, frames received, frames sent, CycleReport), from which
 ``valve_spools``, ``dm1_messages`` and ``counters_frames`` read back what went on the bus.
@@ -28,6 +29,7 @@ from sim.node import NodeConfig, SimNode
 from sim.operators import JoystickCommand, OperatorState
 from sim.scenarios import pump_capacity_l_min
 from sim.sensors import SensorConfig
+from verification.rig import Cycle, Lockstep, Tamper
 
 CYCLE_S = 0.010
 ENABLE = 1
@@ -74,16 +76,6 @@ class StickOperator:
 
 
 @dataclass
-class Cycle:
-    """One recorded gateway cycle."""
-
-    t: float
-    received: list[RawFrame]
-    sent: list[Frame]
-    report: CycleReport
-
-
-@dataclass
 class Rig:
     """GatewayCore + SimNode in lock-step on a simulated clock (see the module docstring)."""
 
@@ -92,6 +84,9 @@ class Rig:
     start_reach_m: float | None = None
     seed: int = 0
     sensor_noise_m: float = 0.03e-3
+
+    faults: tuple = ()
+    """sim.faults.FaultSpec schedule for the node's injector (times in s of the rig's clock)."""
 
     def __post_init__(self) -> None:
         self.core = GatewayCore(self.config, self.machine)
@@ -105,18 +100,28 @@ class Rig:
         scenario = "approach-diverter" if self.config.diverter else "approach"
         node_cfg = NodeConfig(pump_capacity_l_min=pump_capacity_l_min(scenario, self.machine),
                               sensor=SensorConfig(noise_std_m=self.sensor_noise_m))
-        self.node = SimNode(state, self.stick, db=self.db, seed=self.seed, config=node_cfg)
-        self.tamper: Callable[[float, list[RawFrame]], list[RawFrame]] | None = None
-        self.history: list[Cycle] = []
-        self.k = 0
-        self._to_sim: list[Frame] = []
+        self.node = SimNode(state, self.stick, db=self.db, seed=self.seed, config=node_cfg, faults=self.faults)
+        self.lockstep = Lockstep(self.core, self.node, bus=False, record=True)
 
     # ---- driving ----------------------------------------------------------------------------------------
 
     @property
+    def tamper(self) -> Tamper | None:
+        return self.lockstep.tamper
+
+    @tamper.setter
+    def tamper(self, fn: Tamper | None) -> None:
+        self.lockstep.tamper = fn
+
+    @property
+    def history(self) -> list[Cycle]:
+        assert self.lockstep.history is not None
+        return self.lockstep.history
+
+    @property
     def t(self) -> float:
         """Time of the next cycle."""
-        return self.k * CYCLE_S
+        return len(self.history) * self.core.config.loop.cycle_s
 
     @property
     def last(self) -> Cycle:
@@ -127,20 +132,11 @@ class Rig:
         return self.last.report.state
 
     def cycle(self, extra: Iterable[RawFrame] = ()) -> Cycle:
-        """One gateway cycle: sim step, tamper, extra frames appended, core.step, record."""
-        t = self.t
-        sim_out = self.node.step(t, [(f.arbitration_id, f.data) for f in self._to_sim])
-        frames: list[RawFrame] = [(f.arbitration_id, bytes(f.data), True) for f in sim_out]
-        if self.tamper is not None:
-            frames = list(self.tamper(t, frames))
-        frames.extend(extra)
-        out = self.core.step(t, frames)
-        self._to_sim = out
-        assert self.core.report is not None
-        c = Cycle(t, frames, out, self.core.report)
-        self.history.append(c)
-        self.k += 1
-        return c
+        """One gateway cycle: the sim's sub-steps since the last, tamper, extra frames appended, core.step, record."""
+        if self.lockstep.core is not self.core:
+            self.lockstep.core = self.core
+        self.lockstep.cycle(extra)
+        return self.history[-1]
 
     def run(self, seconds: float, command: JoystickCommand | None = None) -> list[Cycle]:
         """Run for ``seconds`` (whole cycles), optionally setting the joystick first."""

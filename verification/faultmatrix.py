@@ -318,7 +318,7 @@ def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recor
             if case.special == "kill" and not gateway_alive and t >= INJECT_AT_S + 1.0 - 1e-9:
                 gateway_alive = True                          # restart: a fresh process, fresh state
                 rig.core = GatewayCore(config, machine)
-                drain(rig.gw_bus)
+                rig.take_gateway_input()
                 rec.marks["restart"] = t
             if rig.gateway_due and gateway_alive:
                 frames, _ = rig.gateway()
@@ -327,7 +327,7 @@ def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recor
                                                                len(frames))
                 rec.states.append((t, int(rig.core.report.state)))
             elif rig.gateway_due:
-                drain(rig.gw_bus)                             # a dead gateway reads nothing
+                rig.take_gateway_input()                      # a dead gateway reads nothing
             for i, d, _ in rig.observe():
                 sender = "gw" if (i & 0xFF) == config.addresses.gateway_sa else "sim"
                 rec.frames.append((t, i, d, sender))

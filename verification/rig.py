@@ -1,26 +1,44 @@
-"""The lock-step rig: GatewayCore and SimNode on one simulated clock over python-can's in-process virtual bus.
+"""The lock-step rig: GatewayCore and SimNode on one simulated clock, over python-can's virtual bus or direct.
 
-Each tick the simulated machine steps with the frames the bus delivered to it and sends what it produced; every
-cycle_s the gateway steps with what the bus delivered to it and sends its frames; a third endpoint sees every
-frame of both (and can inject, like a foreign node). The same frames, in the same order, as two processes on a
-real bus at a perfect clock: what `gateway bench` and the fault matrix measure.
+Each tick (SIM_STEP_S) the simulated machine steps with the frames that reached it and sends what it produced;
+every cycle_s the gateway steps with what reached it and sends its frames. With ``bus=True`` the frames go
+through python-can's in-process virtual bus, and a third endpoint sees every frame of both (and can inject, like
+a foreign node): the same frames, in the same order, as two processes on a real bus at a perfect clock. With
+``bus=False`` the same hand-over runs through lists (no bus objects, 3-4× cheaper per tick): what the unit
+tests, the soak and the latency benchmark's recording use. Either way a ``tamper`` may rewrite what the gateway
+receives and a ``history`` records every gateway cycle. One sub-step for every harness, so their figures are
+comparable.
 """
 
 from __future__ import annotations
 
 import uuid
-from typing import Iterable
+from dataclasses import dataclass
+from typing import Callable, Iterable
 
 import can
 
-from gateway.core import GatewayCore
+from gateway.core import CycleReport, GatewayCore
 from gateway.j1939 import Frame
 
 SIM_STEP_S = 0.002
 """The simulated machine's sub-step (2 ms: five per 10 ms gateway cycle)."""
 
 BusFrame = tuple[int, bytes, bool]
-"""(arbitration id, data, extended) as a receiver has it."""
+"""(arbitration id, data, extended) as a receiver has it: what GatewayCore.step takes."""
+
+Tamper = Callable[[float, list[BusFrame]], list[BusFrame]]
+"""(t, frames the gateway is about to receive) -> the frames it receives instead."""
+
+
+@dataclass
+class Cycle:
+    """One recorded gateway cycle: its time, what it received, what it sent and its report."""
+
+    t: float
+    received: list[BusFrame]
+    sent: list[Frame]
+    report: CycleReport
 
 
 def drain(bus: can.BusABC) -> list[BusFrame]:
@@ -39,20 +57,36 @@ def send(bus: can.BusABC, frames: Iterable[Frame]) -> None:
         bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=True))
 
 
-class Lockstep:
-    """One session's clock and buses. Call sim(), then gateway() where due, then observe(), then advance()."""
+def _bus_frames(frames: Iterable[Frame]) -> list[BusFrame]:
+    return [(f.arbitration_id, bytes(f.data), True) for f in frames]
 
-    def __init__(self, core: GatewayCore, node, *, sim_step_s: float = SIM_STEP_S, name: str = "lp19-rig",
-                 observer: bool = False) -> None:
+
+class Lockstep:
+    """One session's clock and hand-over. Call sim(), then gateway() where due, then observe(), then advance()."""
+
+    def __init__(self, core: GatewayCore, node, *, sim_step_s: float = SIM_STEP_S, bus: bool = True,
+                 name: str = "lp19-rig", observer: bool = False, record: bool = False) -> None:
         self.core = core
         self.node = node
         self.sim_step_s = sim_step_s
         self.per_cycle = max(1, round(core.config.loop.cycle_s / sim_step_s))
+        if abs(self.per_cycle * sim_step_s - core.config.loop.cycle_s) > 1e-9:
+            raise ValueError(f"the gateway's cycle {core.config.loop.cycle_s:g} s is not a whole number of "
+                             f"sim sub-steps of {sim_step_s:g} s")
         self.tick = 0
-        channel = f"{name}-{uuid.uuid4().hex[:8]}"
-        self.gw_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-        self.sim_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-        self.x_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True) if observer else None
+        self.tamper: Tamper | None = None
+        self.history: list[Cycle] | None = [] if record else None
+        self.bus = bus
+        self.gw_bus = self.sim_bus = self.x_bus = None
+        if bus:
+            channel = f"{name}-{uuid.uuid4().hex[:8]}"
+            self.gw_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+            self.sim_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+            if observer:
+                self.x_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        self._to_gw: list[BusFrame] = []
+        self._to_sim: list[BusFrame] = []
+        self._seen: list[BusFrame] | None = [] if observer and not bus else None
 
     @property
     def t(self) -> float:
@@ -66,31 +100,79 @@ class Lockstep:
 
     def sim(self) -> tuple[list[BusFrame], list[Frame]]:
         """Step the machine with what reached it; send what it produced: (received, sent)."""
-        received = drain(self.sim_bus)
+        if self.sim_bus is not None:
+            received = drain(self.sim_bus)
+        else:
+            received, self._to_sim = self._to_sim, []
         out = self.node.step(self.t, [(i, d) for i, d, _ in received])
-        send(self.sim_bus, out)
+        if self.sim_bus is not None:
+            send(self.sim_bus, out)
+        else:
+            sent = _bus_frames(out)
+            self._to_gw.extend(sent)
+            if self._seen is not None:
+                self._seen.extend(sent)
         return received, out
 
-    def gateway(self) -> tuple[list[BusFrame], list[Frame]]:
-        """One gateway cycle with what reached it; send its frames: (received, sent)."""
-        received = drain(self.gw_bus)
+    def gateway(self, extra: Iterable[BusFrame] = ()) -> tuple[list[BusFrame], list[Frame]]:
+        """One gateway cycle with what reached it (tampered, then extra appended); send its frames."""
+        received = self.take_gateway_input()
+        if self.tamper is not None:
+            received = list(self.tamper(self.t, received))
+        received.extend(extra)
         out = self.core.step(self.t, received)
-        send(self.gw_bus, out)
+        if self.gw_bus is not None:
+            send(self.gw_bus, out)
+        else:
+            sent = _bus_frames(out)
+            self._to_sim.extend(sent)
+            if self._seen is not None:
+                self._seen.extend(sent)
+        if self.history is not None:
+            assert self.core.report is not None
+            self.history.append(Cycle(self.t, received, out, self.core.report))
         return received, out
+
+    def take_gateway_input(self) -> list[BusFrame]:
+        """What reached the gateway since its last cycle (a dead gateway's caller throws it away)."""
+        if self.gw_bus is not None:
+            return drain(self.gw_bus)
+        received, self._to_gw = self._to_gw, []
+        return received
 
     def inject(self, frames: Iterable[Frame]) -> None:
         """Frames from a third node (the observer endpoint)."""
-        assert self.x_bus is not None, "inject needs Lockstep(observer=True)"
-        send(self.x_bus, frames)
+        if self.x_bus is not None:
+            send(self.x_bus, frames)
+            return
+        assert self._seen is not None, "inject needs Lockstep(observer=True)"
+        sent = _bus_frames(frames)
+        self._to_gw.extend(sent)
+        self._to_sim.extend(sent)
 
     def observe(self) -> list[BusFrame]:
         """Every frame the gateway and the machine sent since the last call (the observer endpoint)."""
-        return drain(self.x_bus) if self.x_bus is not None else []
+        if self.x_bus is not None:
+            return drain(self.x_bus)
+        if self._seen is None:
+            return []
+        seen, self._seen = self._seen, []
+        return seen
 
     def advance(self) -> None:
         self.tick += 1
 
+    def cycle(self, extra: Iterable[BusFrame] = ()) -> tuple[list[BusFrame], list[Frame]]:
+        """Sim ticks up to and including the next gateway cycle, then that cycle: (received, sent)."""
+        while True:
+            self.sim()
+            if self.gateway_due:
+                result = self.gateway(extra)
+                self.advance()
+                return result
+            self.advance()
+
     def close(self) -> None:
-        for bus in (self.gw_bus, self.sim_bus, self.x_bus):
-            if bus is not None:
-                bus.shutdown()
+        for b in (self.gw_bus, self.sim_bus, self.x_bus):
+            if b is not None:
+                b.shutdown()
