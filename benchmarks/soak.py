@@ -54,6 +54,7 @@ from gateway.safety import State  # noqa: E402
 from sim.faults import FaultInjector, FaultSpec  # noqa: E402
 from sim.operators import _enter  # noqa: E402
 from sim.scenarios import build_node  # noqa: E402
+from verification import catalogue  # noqa: E402
 from verification.rig import Lockstep  # noqa: E402
 
 CYCLE_S = 0.010
@@ -77,19 +78,8 @@ def rss_bytes() -> int:
 
 
 def fault_menu() -> list[tuple[str, str, dict]]:
-    """(kind, target, params) the schedule draws from."""
-    return [
-        ("drop", "joystick", {}), ("drop", "boom", {}), ("drop", "sensors", {}),
-        ("delay", "joystick", {"delay_s": 0.08}), ("delay", "arm", {"delay_s": 0.03}),
-        ("freeze", "arm", {}), ("freeze", "stand", {}),
-        ("noise", "boom", {"std_m": 0.005}), ("noise", "stand", {"std_m": 0.002}),
-        ("bad_crc", "boom", {}), ("bad_crc", "joystick", {}),
-        ("out_of_range", "joystick", {"raw": 1022}), ("out_of_range", "joystick", {"raw": 1023}),
-        ("out_of_range", "joystick", {"raw": 1010}), ("out_of_range", "arm", {"raw": 65534}),
-        ("out_of_range", "boom", {"rod_m": 0.1}),
-        ("wrong_length", "stand", {}), ("wrong_length", "joystick", {"length": 6}),
-        ("counter_repeat", "boom", {}), ("counter_skip", "arm", {}),
-    ]
+    """(kind, target, params) the schedule draws from: the catalogue's soak cases."""
+    return [(c.kind, c.target, dict(c.params)) for c in catalogue.for_harness(catalogue.SOAK)]
 
 
 class Soak:

@@ -45,6 +45,7 @@ from gateway.j1939 import Frame, read_dm1s
 from gateway.kinematics import load_machine
 from gateway.kinematics.geometry import Machine
 
+from . import catalogue
 from .rig import SIM_STEP_S, Lockstep, drain
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -175,7 +176,7 @@ class RecoveringOperator:
 
 @dataclass(frozen=True)
 class Case:
-    """One row of the matrix: what is injected and what the gateway must do."""
+    """One row of the matrix (a verification.catalogue case with its window): what is injected, what must follow."""
 
     key: str
     fault: str
@@ -194,67 +195,24 @@ class Case:
     operator: dict = field(default_factory=dict)
 
 
-def _limits() -> tuple[safety.Limits, float, float]:
-    lim = safety.Limits()
-    return lim, 0.010, 0.020
-
-
 def cases() -> list[Case]:
-    """The faults of issue 5, in its order."""
-    lim, sensor_p, js_p = _limits()
+    """The matrix's rows: the catalogue's cases for the virtual-bus matrix, with its window filled in."""
     t0, t1 = INJECT_AT_S, INJECT_AT_S + WINDOW_S
-    n = lim.integrity_fault_threshold
     w = f"{t0:g}:{t1:g}"
-    F = safety.Fault
-    return [
-        Case("joystick_timeout", "joystick timeout", f"drop:joystick:{w}", (f"drop:joystick:{w}",),
-             (F.JOYSTICK_TIMEOUT,), f"age of last BJM1 > {lim.joystick_timeout_s * 1e3:g} ms: limit − 20 ms period",
-             lim.joystick_timeout_s - js_p),
-        Case("joystick_1022", "joystick 1022 (error)", f"out_of_range:joystick:{w}:raw=1022",
-             (f"out_of_range:joystick:{w}:raw=1022",), (F.JOYSTICK_ERROR,), "first frame (immediate)"),
-        Case("joystick_1023", "joystick 1023 (not available)", f"out_of_range:joystick:{w}:raw=1023",
-             (f"out_of_range:joystick:{w}:raw=1023",), (F.JOYSTICK_NOT_AVAILABLE,), "first frame (immediate)"),
-        Case("sensor_timeout", "sensor timeout (boom)", f"drop:boom:{w}", (f"drop:boom:{w}",),
-             (F.SENSOR_TIMEOUT_BOOM,), f"age of last accepted > {lim.sensor_timeout_s * 1e3:g} ms: limit − 10 ms period",
-             lim.sensor_timeout_s - sensor_p),
-        Case("sensor_stuck", "sensor stuck at one value (arm)", f"freeze:arm:{w}", (f"freeze:arm:{w}",),
-             (F.NOT_RESPONDING_ARM,), "rod not following its command for 250 ms (the filter follows a frozen "
-             "value at this speed as a deceleration; faster, 5 NIS rejections catch it first)", None, 0.35),
-        Case("sensor_jump", "sensor jump (boom, to 100 mm)", f"out_of_range:boom:{w}:rod_m=0.1",
-             (f"out_of_range:boom:{w}:rod_m=0.1",), (F.SENSOR_INNOVATION_BOOM,),
-             "5 consecutive NIS rejections: 4 × 10 ms", 4 * sensor_p),
-        Case("sensor_noise", "sensor noise burst (boom, σ 20 mm)", f"noise:boom:{w}:std_m=0.02,seed=5",
-             (f"noise:boom:{w}:std_m=0.02,seed=5",), (F.SENSOR_INNOVATION_BOOM,),
-             "5 consecutive or 6 of the last 20 readings rejected by the NIS gate (data-dependent)", None, 0.1),
-        Case("sensor_noise_5mm", "sensor noise burst (boom, σ 5 mm)", f"noise:boom:{w}:std_m=0.005,seed=5",
-             (f"noise:boom:{w}:std_m=0.005,seed=5",), (F.SENSOR_INNOVATION_BOOM,),
-             "5 consecutive or 6 of the last 20 readings rejected by the NIS gate (data-dependent)", None, 0.15),
-        Case("checksum", "checksum errors (stand)", f"bad_crc:stand:{w}", (f"bad_crc:stand:{w}",),
-             (F.CHECKSUM_STAND,), f"error counter reaches {n}: {n - 1} × 10 ms", (n - 1) * sensor_p),
-        Case("counter_repeat", "repeated counter (boom)", f"counter_repeat:boom:{w}", (f"counter_repeat:boom:{w}",),
-             (F.COUNTER_BOOM,), f"error counter reaches {n}; first frame of the window is the original: {n} × 10 ms",
-             n * sensor_p),
-        Case("counter_skip", "skipped counter (arm)", f"counter_skip:arm:{w}", (f"counter_skip:arm:{w}",),
-             (F.COUNTER_ARM,), f"error counter reaches {n}: {n - 1} × 10 ms", (n - 1) * sensor_p),
-        Case("out_of_range_sensor", "out-of-range value (stand, raw 0xFFFE)", f"out_of_range:stand:{w}:raw=65534",
-             (f"out_of_range:stand:{w}:raw=65534",), (F.OUT_OF_RANGE_STAND,), "first frame (immediate)"),
-        Case("out_of_range_joystick", "out-of-range value (joystick, raw 1010)", f"out_of_range:joystick:{w}:raw=1010",
-             (f"out_of_range:joystick:{w}:raw=1010",), (F.OUT_OF_RANGE_JOYSTICK,), "first frame (immediate)"),
-        Case("wrong_length", "wrong frame length (boom, DLC 7)", f"wrong_length:boom:{w}", (f"wrong_length:boom:{w}",),
-             (F.WRONG_LENGTH_BOOM,), "first frame (immediate)"),
-        Case("flood", "flood of unknown ids at full bus load",
-             f"third node: id {FLOOD_ID:#010x} DLC 8, filling 250 kbit/s, {w} s", (), (), "not a fault: ignored",
-             None, special="flood"),
-        Case("enable_released", "enable released mid-motion", f"operator lets go of enable at {t0:g} s (stick forward)",
-             (), (), "first BJM1 with enable released (immediate)", special="let_go", operator={"let_go_at_s": t0}),
-        Case("startup_deflected", "joystick not at neutral at start-up",
-             "operator holds stick forward + enable from 0 to 1.5 s", (), (), "from the first frame (immediate)",
-             special="startup", operator={"startup_deflected_s": 1.5}),
-        Case("gateway_killed", "gateway process killed", f"gateway steps stop at {t0:g} s (restart at {t0 + 1:g} s)",
-             (), (), "valve controller's own setpoint timeout 100 ms", None, special="kill"),
-        Case("bad_config", "config file with a bad field", "`gateway run --config bad.toml` (safety.sensor_timeout_s = -1)",
-             (), (), "refused at start", None, special="config"),
-    ]
+    special_how = {"flood": f"third node: id {FLOOD_ID:#010x} DLC 8, filling 250 kbit/s, {w} s",
+                   "let_go": f"operator lets go of enable at {t0:g} s (stick forward)",
+                   "kill": f"gateway steps stop at {t0:g} s (restart at {t0 + 1:g} s)"}
+    special_operator = {"let_go": {"let_go_at_s": t0}}
+    out = []
+    for c in catalogue.for_harness(catalogue.MATRIX):
+        if c.special:
+            how, sim_faults = c.how or special_how[c.special], ()
+        else:
+            how = c.spec_text(t0, t1)
+            sim_faults = (how,)
+        out.append(Case(c.key, c.title, how, sim_faults, c.expect, c.detect, c.detect_s, c.detect_max_s,
+                        c.special, dict(c.operator) or special_operator.get(c.special, {})))
+    return out
 
 
 # ---- running a session --------------------------------------------------------------------------------------

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import pytest
 
+from verification import catalogue
 from verification import faultmatrix as fm
 from gateway.codec import GatewayDatabase, SensorFrame
 from gateway.safety import CYLINDERS, Fault, FaultKind, fault_for
@@ -61,9 +62,8 @@ GATEWAY_UP_S = 30.0
 RECORDER_RCVBUF = 16 * 1024 * 1024
 """The matrix records every frame of the session (the flood's too) in this process."""
 DB = GatewayDatabase()
-VCAN_CASES = ("joystick_timeout", "joystick_1022", "joystick_1023", "sensor_timeout", "sensor_stuck", "sensor_jump",
-              "sensor_noise", "checksum", "counter_repeat", "counter_skip", "out_of_range_sensor",
-              "out_of_range_joystick", "wrong_length")
+VCAN_CASES = tuple(c.key for c in catalogue.for_harness(catalogue.VCAN))
+"""The catalogue's cases for the vcan matrix."""
 RESULTS: dict[str, dict] = {}
 
 
