@@ -20,8 +20,8 @@ from . import coordinator as co
 from . import safety
 from .actuators import ACTUATORS
 from .codec import (
-    ActiveMode, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected, RejectReason,
-    SensorFrame, SpeedMode, ValveState,
+    ActiveMode, ButtonState, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected,
+    RejectReason, SensorFrame, SpeedMode, ValveState,
 )
 from .config import GatewayConfig
 from .estimator import CylinderEstimator
@@ -81,13 +81,16 @@ def _all_finite(command: co.Command, pose: co.Pose | None, out: co.Output | None
     return all(math.isfinite(v) for v in values)
 
 
-def _joystick_condition(d: JoystickFrame) -> tuple[bool, bool]:
-    """(error, not available) of one BJM1: 1022 or an invalid frame is an error, 1023 not available;
-    an out-of-range position is neither (it is an integrity event of its own)."""
+def _joystick_condition(d: JoystickFrame, watched_buttons: tuple[int, ...]) -> tuple[bool, bool]:
+    """(error, not available) of one BJM1: a position 1022 or an invalid frame is an error, 1023 not available;
+    an out-of-range position is neither (it is an integrity event of its own). A watched button (the enable
+    and the mode toggle) reporting 10 is an error and 11 not available: a state that is neither pressed nor
+    released, so it can never make a rising edge."""
     raws = (d.x_raw, d.y_raw)
-    not_available = JOYSTICK_NOT_AVAILABLE_RAW in raws
-    error = JOYSTICK_ERROR_RAW in raws or (not d.valid and not not_available
-                                           and d.reason is not RejectReason.OUT_OF_RANGE)
+    states = [d.buttons[n - 1] for n in watched_buttons]
+    not_available = JOYSTICK_NOT_AVAILABLE_RAW in raws or ButtonState.NOT_AVAILABLE in states
+    error = (JOYSTICK_ERROR_RAW in raws or ButtonState.ERROR in states
+             or (not d.valid and not not_available and d.reason is not RejectReason.OUT_OF_RANGE))
     return error, not_available
 
 
@@ -135,6 +138,9 @@ class GatewayCore:
         self.rejected_log: deque[tuple[float, Rejected]] = deque(maxlen=REJECTED_KEPT)
         self._reject_logged_s: dict[RejectReason, float] = {}
         self.frames_received = 0
+        self.clock_steps_back = 0
+        """Cycles whose time lay before the previous cycle's (each one a CLOCK fault)."""
+        self._watched_buttons = (cfg.buttons.enable, cfg.buttons.mode_toggle)
         # Whether any joystick frame of this cycle, not only the latest, reported error (1022) / n.a. (1023).
         self._js_error = False
         self._js_not_available = False
@@ -157,7 +163,7 @@ class GatewayCore:
                     if source in safety.CYLINDERS:
                         self.counter_checks[safety.CYLINDERS.index(source)].reset()
             elif isinstance(d, JoystickFrame):
-                self.joystick = _JoystickSeen(d, now_s, *_joystick_condition(d))
+                self.joystick = _JoystickSeen(d, now_s, *_joystick_condition(d, self._watched_buttons))
                 self._js_error |= self.joystick.error
                 self._js_not_available |= self.joystick.not_available
                 if d.reason is RejectReason.OUT_OF_RANGE:
@@ -203,7 +209,7 @@ class GatewayCore:
         return safety.integrity_event(source, kind)
 
     def _inputs(self, now_s: float, events: list[safety.IntegrityEvent], command_finite: bool,
-                compute_ok: bool) -> safety.CycleInputs:
+                compute_ok: bool, clock_ok: bool) -> safety.CycleInputs:
         """Assemble what the supervisor checks this cycle."""
         js = self.joystick.frame
         b = self.config.buttons
@@ -222,7 +228,7 @@ class GatewayCore:
             sensors.append(safety.SensorInput(age_s=est.age_s(now_s), innovation_fault=est.innovation_fault,
                                               in_stroke=in_stroke, responding=self._responding(i, now_s)))
         return safety.CycleInputs(now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
-                                  command_finite=command_finite, compute_ok=compute_ok)
+                                  command_finite=command_finite, compute_ok=compute_ok, clock_ok=clock_ok)
 
     def _responding(self, i: int, now_s: float) -> bool:
         """False once rod i has lagged far behind its command for RESPONSE_TIMEOUT_S (see the constants)."""
@@ -271,6 +277,9 @@ class GatewayCore:
         """One gateway cycle at time now_s (s, monotonic) with the frames received since the last one."""
         if not math.isfinite(now_s):
             return self._clock_fault(now_s)
+        clock_ok = self.last_cycle_s is None or now_s >= self.last_cycle_s
+        if not clock_ok:
+            self._clock_went_back(now_s)
         dt = self.config.loop.cycle_s if self.last_cycle_s is None else max(0.0, now_s - self.last_cycle_s)
         self.last_cycle_s = now_s
         for est in self.estimators:
@@ -280,7 +289,7 @@ class GatewayCore:
         command = self._command()
         new_co, out, compute_ok = self._candidate(pose, command, dt)
         finite = _all_finite(command, pose, out)
-        inputs = self._inputs(now_s, events, finite, compute_ok)
+        inputs = self._inputs(now_s, events, finite, compute_ok, clock_ok)
         self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
         if decision.reset_estimators:
             for est, last in zip(self.estimators, self.last_sensor):
@@ -309,6 +318,18 @@ class GatewayCore:
         self.report = CycleReport(now_s, state, self.mode, spools, pose, cap, flags, rec, decision.active_faults,
                                   caps, cgd_v)
         return self._transmit(now_s, decision, spools, state, pose, cap, flags, rec)
+
+    def _clock_went_back(self, now_s: float) -> None:
+        """The clock reads earlier than the last cycle: count it, and re-anchor what is scheduled on the old time
+        base. Data stamped on it now lies in the future, and a future age is stale (safety._stale), so nothing old
+        passes for fresh; the supervisor raises CLOCK this cycle (neutral, recovery by neutral + enable)."""
+        self.clock_steps_back += 1
+        LOG.error("clock went back %.6f s (t=%.6f s after %.6f s): CLOCK fault", self.last_cycle_s - now_s,
+                  now_s, self.last_cycle_s)
+        self.next_status_s = self.next_counters_s = self.next_dm1_s = now_s
+        self.pending_tp = deque((now_s + k * self.config.loop.bam_gap_s, f)
+                                for k, (_, f) in enumerate(self.pending_tp))
+        self.lagging_since = [None] * len(ACTUATORS)
 
     def _clock_fault(self, now_s: float) -> list[Frame]:
         """A non-finite clock reading: nothing can be timed, so NOT_FINITE, neutral, and the frames wait."""

@@ -60,6 +60,7 @@ class FaultKind(Enum):
     NOT_FINITE = "not finite"
     COMPUTE = "compute"
     CONFIG = "config"
+    CLOCK = "clock"
 
 
 @dataclass(frozen=True)
@@ -80,9 +81,9 @@ class FaultClass:
 FAULT_CLASSES: tuple[FaultClass, ...] = (
     FaultClass(FaultKind.TIMEOUT, 520200, 9, ("JOYSTICK_TIMEOUT", "Joystick message not received"),
                ("SENSOR_TIMEOUT_{NAME}", "{Title} rod sensor: no accepted measurement")),
-    FaultClass(FaultKind.CHECKSUM, 520210, 2, ("CHECKSUM_JOYSTICK", "Joystick message checksum errors"),
+    FaultClass(FaultKind.CHECKSUM, 520210, 2, None,
                ("CHECKSUM_{NAME}", "{Title} sensor message checksum errors")),
-    FaultClass(FaultKind.COUNTER, 520220, 9, ("COUNTER_JOYSTICK", "Joystick message counter repeated or skipped"),
+    FaultClass(FaultKind.COUNTER, 520220, 9, None,
                ("COUNTER_{NAME}", "{Title} sensor message counter repeated or skipped")),
     FaultClass(FaultKind.WRONG_LENGTH, 520230, 2, ("WRONG_LENGTH_JOYSTICK", "Joystick message with wrong length"),
                ("WRONG_LENGTH_{NAME}", "{Title} sensor message with wrong length")),
@@ -90,10 +91,12 @@ FAULT_CLASSES: tuple[FaultClass, ...] = (
                ("OUT_OF_RANGE_JOYSTICK", "Joystick signal outside its valid range"),
                ("OUT_OF_RANGE_{NAME}", "{Title} sensor signal outside its valid range")),
     FaultClass(FaultKind.NOT_AVAILABLE, 520250, 31,
-               ("JOYSTICK_NOT_AVAILABLE", "Joystick reports position not available (1023)"),
+               ("JOYSTICK_NOT_AVAILABLE", "Joystick reports not available (a position 1023, or the enable or mode "
+                                          "button 11)"),
                ("SENSOR_NOT_AVAILABLE_{NAME}", "{Title} sensor reports not available")),
     FaultClass(FaultKind.DEVICE_ERROR, 520260, 19,
-               ("JOYSTICK_ERROR", "Joystick reports an error (1022 or status error)"), None),
+               ("JOYSTICK_ERROR", "Joystick reports an error (a position 1022, or the enable or mode button 10)"),
+               None),
     FaultClass(FaultKind.INNOVATION, 520270, 2, None,
                ("SENSOR_INNOVATION_{NAME}", "{Title} rod reading inconsistent with its motion")),
     FaultClass(FaultKind.OUT_OF_STROKE, 520280, 13, None,
@@ -107,6 +110,7 @@ MACHINE_FAULTS: tuple[tuple[str, int, int, FaultKind, str], ...] = (
     ("NOT_FINITE", 520300, 2, FaultKind.NOT_FINITE, "NaN or infinity in inputs or computed commands"),
     ("COMPUTE", 520301, 14, FaultKind.COMPUTE, "Coordinator exception or kinematic singularity"),
     ("CONFIG", 520302, 13, FaultKind.CONFIG, "Invalid configuration or limits"),
+    ("CLOCK", 520303, 2, FaultKind.CLOCK, "Gateway clock went backwards"),
 )
 """Faults of the gateway itself (no source): name, SPN, FMI, class, text."""
 
@@ -162,8 +166,9 @@ _EVENT_FAULT_KIND = {
 _COUNTED = (EventKind.BAD_CHECKSUM, EventKind.BAD_COUNTER)
 _IMMEDIATE = (EventKind.WRONG_LENGTH, EventKind.OUT_OF_RANGE, EventKind.NOT_AVAILABLE)
 _COUNTER_FAULT: dict[tuple[Source, EventKind], Fault] = {
-    (s, k): fault_for(_EVENT_FAULT_KIND[k], s) for s in Source for k in _COUNTED}
-"""The fault each up/down error counter raises."""
+    (s, k): fault_for(_EVENT_FAULT_KIND[k], s) for s in CYLINDERS for k in _COUNTED}
+"""The fault each up/down error counter raises: the sensors' (BJM1 carries no checksum or counter, so the
+joystick has neither counter; such a verdict on it is a decoding error, raised at once as JOYSTICK_ERROR)."""
 
 
 @dataclass(frozen=True)
@@ -247,6 +252,8 @@ class CycleInputs:
     command_finite: bool = True
     compute_ok: bool = True
     config_ok: bool = True
+    clock_ok: bool = True
+    """False in the cycle whose time lies before the previous cycle's (a clock that went backwards)."""
 
     def __post_init__(self) -> None:
         if len(self.sensors) != len(CYLINDERS):
@@ -259,7 +266,7 @@ _LAMPS: dict[tuple[bool, bool], Lamps] = {(amber, red): Lamps(amber_warning=int(
 
 
 def _zero_counts() -> dict[tuple[Source, EventKind], int]:
-    return {(s, k): 0 for s in Source for k in _COUNTED}
+    return {key: 0 for key in _COUNTER_FAULT}
 
 
 @dataclass(frozen=True)
@@ -297,7 +304,8 @@ class Decision:
     reset_estimators: bool
     """Re-initialise each estimator at its latest received measurement, stamped with that frame's time."""
     toggle_mode: bool
-    """Switch the joystick mode now (only in READY, on the toggle's rising edge)."""
+    """Switch the joystick mode now: only in READY (this cycle and the last), at neutral with the enable released,
+    on the toggle's rising edge."""
 
 
 def dm1_dtcs(active_faults: frozenset[Fault] | set[Fault],
@@ -318,8 +326,8 @@ def _finite(value: float | None) -> bool:
 
 
 def _stale(age_s: float | None, timeout_s: float) -> bool:
-    """Too old or missing; NaN counts as stale."""
-    return age_s is None or not age_s <= timeout_s
+    """Too old, missing, or from the future (the clock went back since it was stamped); NaN counts as stale."""
+    return age_s is None or not 0.0 <= age_s <= timeout_s
 
 
 def _integrity(state: SupervisorState, events: tuple[IntegrityEvent, ...], limits: Limits
@@ -332,9 +340,13 @@ def _integrity(state: SupervisorState, events: tuple[IntegrityEvent, ...], limit
     for ev in events:
         if ev.kind == EventKind.GOOD:
             for k in _COUNTED:
-                counts[(ev.source, k)] = max(0, counts[(ev.source, k)] - limits.integrity_count_down)
+                key = (ev.source, k)
+                if key in counts:
+                    counts[key] = max(0, counts[key] - limits.integrity_count_down)
             if pending:
                 pending = {f for f in pending if f.source != ev.source}
+        elif ev.kind in _COUNTED and (ev.source, ev.kind) not in counts:
+            hits.add(Fault.JOYSTICK_ERROR)
         elif ev.kind in _COUNTED:
             key = (ev.source, ev.kind)
             counts[key] = min(limits.integrity_count_max, counts[key] + limits.integrity_count_up)
@@ -363,6 +375,8 @@ def _conditions(state: SupervisorState, inputs: CycleInputs, limits: Limits, sta
         present.add(Fault.COMPUTE)
     if not inputs.config_ok or not limits_valid(limits):
         present.add(Fault.CONFIG)
+    if not inputs.clock_ok:
+        present.add(Fault.CLOCK)
     if _stale(js.age_s, limits.joystick_timeout_s) and (joystick_present or startup_over):
         present.add(Fault.JOYSTICK_TIMEOUT)
     if js.age_s is not None and js.error:
@@ -439,14 +453,17 @@ def step(state: SupervisorState, inputs: CycleInputs, limits: Limits = Limits()
             reset_estimators, reset_armed = True, False
         elif not at_rest:
             reset_armed = True
-    toggle_mode = new == State.READY and js.mode_toggle_pressed and not state.toggle_prev
+    toggle_mode = (new == State.READY and state.state == State.READY and at_rest
+                   and js.mode_toggle_pressed and not state.toggle_prev)
+    # a button in error or not available is unknown, never "released": the next "pressed" is no rising edge
+    unknown = js.error or js.not_available
 
     present_f = frozenset(present)
     dtcs = tuple(dm1_dtcs(active, occurrences))
     lamps = dm1_lamps(active, present_f)
     new_state = replace(state, state=new, active=active, occurrences=occurrences, error_counts=counts,
                         pending=pending, seen=frozenset(seen), boot_s=boot_s,
-                        enable_prev=js.enable_pressed, toggle_prev=js.mode_toggle_pressed,
+                        enable_prev=js.enable_pressed or unknown, toggle_prev=js.mode_toggle_pressed or unknown,
                         rest_seen=rest_seen, reset_armed=reset_armed, dm1_prev=(dtcs, lamps))
     decision = Decision(
         state=new,
@@ -521,6 +538,7 @@ _RECOVERY = {
     FaultKind.NOT_FINITE: "all inputs and commands finite",
     FaultKind.COMPUTE: "coordinator computes without error",
     FaultKind.CONFIG: "valid configuration loaded",
+    FaultKind.CLOCK: "the next cycle (the new time base is used; stale data stays stale until new frames)",
 }
 
 

@@ -523,7 +523,8 @@ def test_random_scenarios_with_or_without_boot(sc):
 
 # ---- supervisor properties (extending tests/test_safety.py's motion property) -------------------------------
 
-AGES = [0.0, 0.005, 0.049, 0.05, 0.051, 0.059, 0.06, 0.061, 0.3, None, math.nan, math.inf]
+AGES = [0.0, 0.005, 0.049, 0.05, 0.051, 0.059, 0.06, 0.061, 0.3, None, math.nan, math.inf, -0.001]
+"""-0.001: data stamped after now, as after a clock that went back (stale, never fresh)."""
 s_in = st.builds(SensorInput, age_s=st.sampled_from(AGES), innovation_fault=st.sampled_from([False] * 9 + [True]),
                  in_stroke=st.sampled_from([True] * 9 + [False]), responding=st.sampled_from([True] * 9 + [False]))
 j_in = st.builds(JoystickInput, age_s=st.sampled_from(AGES), error=st.sampled_from([False] * 9 + [True]),
@@ -580,7 +581,10 @@ def test_supervisor_invariants_hold_for_any_inputs_and_limits(limits, raw):
         assert d.lamps == dm1_lamps(d.active_faults, d.present_faults)
         assert d.dm1_changed == ((d.dtcs, d.lamps) != prev_dm1)
         assert d.reset_estimators <= (d.state == State.FAULT)
-        assert d.toggle_mode == (d.state == State.READY and js.mode_toggle_pressed and not prev_toggle)
+        fresh = js.age_s is not None and 0.0 <= js.age_s <= limits.joystick_timeout_s
+        at_rest = fresh and not js.error and not js.not_available and js.neutral and not js.enable_pressed
+        assert d.toggle_mode == (d.state == State.READY and prev_state == State.READY and at_rest
+                                 and js.mode_toggle_pressed and not prev_toggle)
         if d.state == State.ACTIVE and prev_state != State.ACTIVE:
             assert prev_state == State.READY and js.enable_pressed and not prev_enable and js.neutral
         if d.state == State.READY and prev_state == State.FAULT:
@@ -595,12 +599,14 @@ def test_supervisor_invariants_hold_for_any_inputs_and_limits(limits, raw):
         if d.state == State.FAULT:
             assert (d.recommendation == Recommendation.FAULT) == bool(d.present_faults)
         prev_dm1, prev_occ = (d.dtcs, d.lamps), dict(d.occurrence_counts)
-        prev_enable, prev_toggle, prev_state = js.enable_pressed, js.mode_toggle_pressed, d.state
+        unknown = js.error or js.not_available       # a button in error / n.a. is never "released"
+        prev_enable, prev_toggle = js.enable_pressed or unknown, js.mode_toggle_pressed or unknown
+        prev_state = d.state
 
 
 @settings(PROPS, max_examples=examples(200))
 @given(limits=limits_st.filter(lambda lim: lim.integrity_fault_threshold <= lim.integrity_count_max),
-       source=st.sampled_from(list(Source)), kind=st.sampled_from([EventKind.BAD_CHECKSUM, EventKind.BAD_COUNTER]),
+       source=st.sampled_from(CYLINDERS), kind=st.sampled_from([EventKind.BAD_CHECKSUM, EventKind.BAD_COUNTER]),
        pattern=st.lists(st.booleans(), min_size=1, max_size=40))
 def test_integrity_counter_matches_a_reference_model(limits, source, kind, pattern):
     """Up/down counter against an independent model: +up per bad, -down per good, 0..max, fault at threshold."""
@@ -636,6 +642,22 @@ def test_timeouts_trip_exactly_above_their_limit(limits, which, age):
         limit, f = limits.sensor_timeout_s, fault_for(FaultKind.TIMEOUT, CYLINDERS[i])
     s, d = step(SupervisorState(), CycleInputs(0.0, js, tuple(sensors)), limits)  # type: ignore[arg-type]
     assert (f in d.present_faults) == (age > limit)
+
+
+@settings(PROPS, max_examples=examples(200))
+@given(which=st.sampled_from(["joystick"] + [f"sensor{i}" for i in range(3)]),
+       ahead=st.floats(1e-9, 100.0, allow_nan=False))
+def test_an_age_from_the_future_is_stale(which, ahead):
+    """Data stamped after now (the clock went back since) times out at once: it never counts as fresh."""
+    js, sensors = JoystickInput(age_s=0.01), [SensorInput(0.0)] * 3
+    if which == "joystick":
+        js, f = JoystickInput(age_s=-ahead), Fault.JOYSTICK_TIMEOUT
+    else:
+        i = int(which[-1])
+        sensors[i] = SensorInput(age_s=-ahead)
+        f = fault_for(FaultKind.TIMEOUT, CYLINDERS[i])
+    s, d = step(SupervisorState(), CycleInputs(0.0, js, tuple(sensors)))  # type: ignore[arg-type]
+    assert f in d.present_faults and d.state == State.FAULT
 
 
 # ---- decoder properties (beyond tests/test_codec.py's never-raises and round trips) ---------------------------

@@ -109,13 +109,17 @@ def test_dtcs_proprietary_unique_and_standard_fmis():
 
 
 def test_per_source_and_per_cylinder_coverage():
-    for kind in (FaultKind.TIMEOUT, FaultKind.CHECKSUM, FaultKind.COUNTER,
-                 FaultKind.WRONG_LENGTH, FaultKind.OUT_OF_RANGE, FaultKind.NOT_AVAILABLE):
+    for kind in (FaultKind.TIMEOUT, FaultKind.WRONG_LENGTH, FaultKind.OUT_OF_RANGE, FaultKind.NOT_AVAILABLE):
         assert {fault_for(kind, s).source for s in Source} == set(Source)
-    for kind in (FaultKind.INNOVATION, FaultKind.OUT_OF_STROKE, FaultKind.NOT_RESPONDING):
+    for kind in (FaultKind.CHECKSUM, FaultKind.COUNTER, FaultKind.INNOVATION, FaultKind.OUT_OF_STROKE,
+                 FaultKind.NOT_RESPONDING):
         assert [fault_for(kind, c).source for c in CYLINDERS] == list(CYLINDERS)
     assert Fault.JOYSTICK_TIMEOUT is fault_for(FaultKind.TIMEOUT, Source.JOYSTICK)
     assert (Fault.SENSOR_TIMEOUT_ARM.spn, Fault.SENSOR_TIMEOUT_ARM.fmi) == (520202, 9)
+    # BJM1 carries no checksum and no counter: no DTC promises what nothing can raise
+    for kind in (FaultKind.CHECKSUM, FaultKind.COUNTER):
+        with pytest.raises(KeyError):
+            fault_for(kind, Source.JOYSTICK)
 
 
 def test_fault_doc_is_up_to_date():
@@ -284,7 +288,7 @@ def ev(source: Source, kind: EventKind, n: int = 1) -> tuple[IntegrityEvent, ...
     return (IntegrityEvent(source, kind),) * n
 
 
-@pytest.mark.parametrize("source", list(Source))
+@pytest.mark.parametrize("source", CYLINDERS)
 @pytest.mark.parametrize("kind, fk", [(EventKind.BAD_CHECKSUM, FaultKind.CHECKSUM),
                                       (EventKind.BAD_COUNTER, FaultKind.COUNTER)])
 def test_up_down_counter_faults_on_5th_error(source, kind, fk):
@@ -321,13 +325,22 @@ def test_five_bad_then_good_in_one_cycle_still_faults():
     assert Fault.CHECKSUM_STAND in d.active_faults and not d.motion_allowed
 
 
+@pytest.mark.parametrize("kind", [EventKind.BAD_CHECKSUM, EventKind.BAD_COUNTER])
+def test_a_checksum_or_counter_verdict_on_the_joystick_is_an_error_at_once(kind):
+    """BJM1 has neither a checksum nor a counter: such a verdict is a decoding error, not a count."""
+    run = active()
+    d = run(enable=True, events=ev(Source.JOYSTICK, kind))
+    assert d.state == State.FAULT and d.present_faults == {Fault.JOYSTICK_ERROR}
+    assert (Source.JOYSTICK, kind) not in d.error_counts
+
+
 def test_latched_counter_fault_persists_until_counter_back_to_0():
-    run = faulted(events=ev(Source.JOYSTICK, EventKind.BAD_CHECKSUM, 5))
+    run = faulted(events=ev(Source.ARM, EventKind.BAD_CHECKSUM, 5))
     for n in (4, 3, 2, 1):
-        d = run(events=ev(Source.JOYSTICK, EventKind.GOOD))
-        assert d.present_faults == {Fault.CHECKSUM_JOYSTICK}
-        assert d.error_counts[(Source.JOYSTICK, EventKind.BAD_CHECKSUM)] == n
-    d = run(events=ev(Source.JOYSTICK, EventKind.GOOD))
+        d = run(events=ev(Source.ARM, EventKind.GOOD))
+        assert d.present_faults == {Fault.CHECKSUM_ARM}
+        assert d.error_counts[(Source.ARM, EventKind.BAD_CHECKSUM)] == n
+    d = run(events=ev(Source.ARM, EventKind.GOOD))
     assert not d.present_faults and d.state == State.FAULT
     assert d.recommendation == Recommendation.PRESS_ENABLE
 

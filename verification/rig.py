@@ -75,6 +75,8 @@ class Lockstep:
                              f"sim sub-steps of {sim_step_s:g} s")
         self.tick = 0
         self.tamper: Tamper | None = None
+        self.gateway_clock: Callable[[float], float] | None = None
+        """What the gateway's clock reads at rig time t (None: t); a test makes it jump or go back."""
         self.history: list[Cycle] | None = [] if record else None
         self.bus = bus
         self.gw_bus = self.sim_bus = self.x_bus = None
@@ -120,7 +122,7 @@ class Lockstep:
         if self.tamper is not None:
             received = list(self.tamper(self.t, received))
         received.extend(extra)
-        out = self.core.step(self.t, received)
+        out = self.core.step(self.t if self.gateway_clock is None else self.gateway_clock(self.t), received)
         if self.gw_bus is not None:
             send(self.gw_bus, out)
         else:
