@@ -203,7 +203,7 @@ def run_run(args: argparse.Namespace) -> int:
     import signal
 
     from . import runtime
-    from .config import load_config
+    from .config import config_problem, load_config
     from .core import GatewayCore
 
     import logging
@@ -216,6 +216,9 @@ def run_run(args: argparse.Namespace) -> int:
     if args.speed_mode:
         cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
     machine = load_machine(args.geometry or cfg.machine_file)
+    problem = config_problem(cfg, machine)
+    if problem is not None:
+        raise problem
     core = GatewayCore(cfg, machine)
     log = runtime.FrameLog(args.log, channel=bus_cfg.channel or "can0") if args.log else None
     bus = runtime.open_bus(bus_cfg)

@@ -13,11 +13,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from . import bounds
 from .actuators import ACTUATORS
+from .bounds import Bound
+from .coordinator import BOUNDS as COORDINATION_BOUNDS
 from .coordinator import CoordinatorConfig
 from .errors import ConfigError, read_toml
+from .estimator import BOUNDS as ESTIMATOR_BOUNDS
 from .estimator import EstimatorConfig
-from .safety import Limits, limits_valid
+from .safety import LIMIT_BOUNDS, Limits, limits_valid
 
 T = TypeVar("T")
 SPEED_MODES = ("standard", "diverter")
@@ -52,6 +56,12 @@ class LoopConfig:
     counters_period_s: float = 1.0
     dm1_period_s: float = 1.0
     bam_gap_s: float = 0.050
+
+
+LOOP_BOUNDS: dict[str, Bound] = {
+    "cycle_s": Bound(0.001, 0.1, "the control cycle: at most the valve controller's 100 ms setpoint timeout"),
+    "bam_gap_s": Bound(0.01, 0.2, "J1939-21: 50..200 ms between a BAM's packets (10 ms at the least)"),
+}
 
 
 @dataclass(frozen=True)
@@ -148,6 +158,12 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
             raise ConfigError(source, key, f"unknown section (known: {', '.join(sorted(set(sections) | top))})")
     built = {name: _section(cls, data[name], source, name) for name, cls in sections.items() if name in data}
     speed_mode = data.get("speed_mode", "standard")
+    if "estimator" in data and isinstance(data["estimator"], dict) and "timeout_s" in data["estimator"]:
+        raise ConfigError(source, "estimator.timeout_s", "not a setting of its own: the filter uses "
+                                                         "safety.sensor_timeout_s (one timeout per sensor)")
+    if "safety" in built:
+        est = built.get("estimator", EstimatorConfig())
+        built["estimator"] = dataclasses.replace(est, timeout_s=built["safety"].sensor_timeout_s)
     if speed_mode not in SPEED_MODES:
         raise ConfigError(source, "speed_mode", f"must be one of {', '.join(SPEED_MODES)}, got {speed_mode!r}")
     machine_file = data.get("machine_file")
@@ -179,11 +195,9 @@ def _check(cfg: GatewayConfig) -> None:
             raise ConfigError(src, f"buttons.{name}", f"BJM1 has buttons 1..12, got {n}")
     if len(set(buttons.values())) != len(buttons):
         raise ConfigError(src, "buttons", f"each function needs its own button, got {buttons}")
+    for section, obj, table in BOUNDED(cfg):
+        bounds.check(obj, table, section, src)
     c = cfg.coordination
-    if not 0.0 <= c.deadband < 0.5:
-        raise ConfigError(src, "coordination.deadband", f"must be in 0..0.5, got {c.deadband:g}")
-    if not 0.0 <= c.expo <= 1.0:
-        raise ConfigError(src, "coordination.expo", f"must be in 0..1, got {c.expo:g}")
     if c.brake_accel_m_s2 > c.max_accel_m_s2:
         raise ConfigError(src, "coordination.brake_accel_m_s2",
                           f"must not exceed max_accel_m_s2 ({c.max_accel_m_s2:g}), got {c.brake_accel_m_s2:g}")
@@ -191,14 +205,55 @@ def _check(cfg: GatewayConfig) -> None:
         raise ConfigError(src, "safety", "thresholds inconsistent: need 1 <= integrity_fault_threshold <= "
                                          "integrity_count_max and occurrence_count_max <= 126")
     lp = cfg.loop
-    if not 0.001 <= lp.cycle_s <= 0.1:
-        raise ConfigError(src, "loop.cycle_s", f"must be 0.001..0.1 s, got {lp.cycle_s:g}")
     for name in ("status_period_s", "counters_period_s", "dm1_period_s"):
         if getattr(lp, name) < lp.cycle_s:
             raise ConfigError(src, f"loop.{name}", f"must be at least the cycle ({lp.cycle_s:g} s)")
     if cfg.bus.bitrate is not None and cfg.bus.bitrate not in (125_000, 250_000, 500_000, 1_000_000):
         raise ConfigError(src, "bus.bitrate", f"must be a CAN bitrate (125000, 250000, 500000, 1000000), "
                                               f"got {cfg.bus.bitrate}")
+
+
+def BOUNDED(cfg: GatewayConfig) -> tuple[tuple[str, Any, dict[str, Bound] | Any], ...]:
+    """(section, its values, its hard bounds) of every bounded section of a config."""
+    return (("safety", cfg.safety, LIMIT_BOUNDS), ("estimator", cfg.estimator, ESTIMATOR_BOUNDS),
+            ("coordination", cfg.coordination, COORDINATION_BOUNDS), ("loop", cfg.loop, LOOP_BOUNDS))
+
+
+def machine_problem(cfg: GatewayConfig, machine: Any) -> ConfigError | None:
+    """A setting the machine file makes unsafe (None if none): the slow-down must begin before the stop."""
+    limit = machine.limits.singularity_condition
+    if not cfg.coordination.singularity_slow_condition < limit:
+        return ConfigError(cfg.source, "coordination.singularity_slow_condition",
+                           f"{cfg.coordination.singularity_slow_condition:g} is outside 1..{limit:g} (below the "
+                           f"machine file's modes.singularity_condition, where motion stops)")
+    return None
+
+
+def config_problem(cfg: GatewayConfig, machine: Any) -> ConfigError | None:
+    """The first hard bound a config (built in code, not only loaded) leaves, or the machine's limit it crosses."""
+    try:
+        for section, obj, table in BOUNDED(cfg):
+            bounds.check(obj, table, section, cfg.source)
+    except ConfigError as exc:
+        return exc
+    return machine_problem(cfg, machine)
+
+
+def bounds_markdown() -> str:
+    """The hard bounds of every bounded setting, with the defaults (docs/faults.md)."""
+    d = GatewayConfig()
+    return bounds.table_markdown({name: (obj, table) for name, obj, table in BOUNDED(d)})
+
+
+BOUNDS_BEGIN = "<!-- BEGIN bounds_markdown() -->\n"
+BOUNDS_END = "<!-- END bounds_markdown() -->"
+
+
+def refresh_bounds_doc(doc: str) -> str:
+    """Return doc with the text between the bounds markers replaced by the current table."""
+    head, rest = doc.split(BOUNDS_BEGIN, 1)
+    _, tail = rest.split(BOUNDS_END, 1)
+    return head + BOUNDS_BEGIN + bounds_markdown() + BOUNDS_END + tail
 
 
 def load_config(path: str | Path | None = None) -> GatewayConfig:

@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Mapping
+
+from .bounds import Bound
 
 from .kinematics import modes
 from .kinematics.cylinders import cgd_velocity_from_rods, flow_l_min, joint_angles_from_lengths, rod_velocities_m_s
@@ -50,6 +53,32 @@ class CoordinatorConfig:
     attitude_max_rad_s: float = 0.3
     manual_expo: float = 0.0
     manual_rod_accel_m_s2: float = 1.0
+
+
+BOUNDS: Mapping[str, Bound] = {
+    "deadband": Bound(0.0, 0.5, "a share of the lever's travel"),
+    "expo": Bound(0.0, 1.0, "0 linear .. 1 cubic"),
+    "speed_standard_m_s": Bound(0.01, 0.67, "at most Table 1's diverter speed, what the valves and pump are sized for"),
+    "speed_diverter_m_s": Bound(0.01, 0.67, "at most Table 1's diverter speed"),
+    "max_accel_m_s2": Bound(0.05, 2.0, "the CGD's acceleration: more swings the felling head"),
+    "max_jerk_m_s3": Bound(0.5, 20.0, "the CGD's jerk"),
+    "brake_accel_m_s2": Bound(0.05, 2.0, "the deceleration planned toward a reach limit"),
+    "approach_time_constant_s": Bound(0.02, 1.0, "a few cycles .. a second"),
+    "reach_stop_margin_m": Bound(0.0, 0.1, "stop inside the reach limits, never beyond"),
+    "stroke_stop_margin_m": Bound(0.005, 0.2, "at least the 5 mm stroke tolerance before an end stop"),
+    "rod_brake_accel_m_s2": Bound(0.05, 2.0, "the rod deceleration planned toward an end stop"),
+    "singularity_slow_condition": Bound(1.0, 1000.0, "a condition number (and below the machine's limit, checked "
+                                                     "against the machine file)"),
+    "path_hold_gain_1_s": Bound(0.0, 10.0, "more than 10 /s oscillates against the 60 ms valve lag"),
+    "path_hold_integral_1_s2": Bound(0.0, 20.0, "the path hold's integral gain"),
+    "path_hold_max_m_s": Bound(0.0, 0.3, "a correction, not a motion of its own"),
+    "attitude_gain_1_s": Bound(0.0, 10.0, "the attitude correction's gain"),
+    "attitude_deadband_rad": Bound(0.0, 0.05, "under 3°"),
+    "attitude_max_rad_s": Bound(0.0, 1.0, "the stand's correction rate"),
+    "manual_expo": Bound(0.0, 1.0, "0 linear .. 1 cubic"),
+    "manual_rod_accel_m_s2": Bound(0.05, 3.0, "a lever step never slams a cylinder"),
+}
+"""Hard bounds of the coordination tuning (gateway.bounds)."""
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ tests and the soak run call the same step() with a simulated clock.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
@@ -23,7 +24,7 @@ from .codec import (
     ActiveMode, ButtonState, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected,
     RejectReason, SensorFrame, SpeedMode, ValveState,
 )
-from .config import GatewayConfig
+from .config import GatewayConfig, config_problem
 from .estimator import CylinderEstimator
 from .kinematics import modes
 from .kinematics.geometry import Machine
@@ -119,7 +120,12 @@ class GatewayCore:
         self.coordinator = co.Coordinator(self.machine, cfg.coordination)
         self.counters = {r: 0 for r in RejectReason}
         n = len(ACTUATORS)
-        self.estimators = [CylinderEstimator(cfg.estimator) for _ in range(n)]
+        self.config_problem = config_problem(cfg, self.machine)
+        """Why the config is unusable (a hard bound left, the machine's limit crossed), or None: CONFIG, no motion."""
+        if self.config_problem is not None:
+            LOG.error("%s: CONFIG fault, no motion", self.config_problem)
+        est_cfg = dataclasses.replace(cfg.estimator, timeout_s=cfg.safety.sensor_timeout_s)
+        self.estimators = [CylinderEstimator(est_cfg) for _ in range(n)]
         self.counter_checks = [CounterCheck() for _ in range(n)]
         self.last_sensor: list[tuple[float, float] | None] = [None] * n
         self.commanded_rods: tuple[float, ...] = (0.0,) * n
@@ -228,7 +234,8 @@ class GatewayCore:
             sensors.append(safety.SensorInput(age_s=est.age_s(now_s), innovation_fault=est.innovation_fault,
                                               in_stroke=in_stroke, responding=self._responding(i, now_s)))
         return safety.CycleInputs(now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
-                                  command_finite=command_finite, compute_ok=compute_ok, clock_ok=clock_ok)
+                                  command_finite=command_finite, compute_ok=compute_ok, clock_ok=clock_ok,
+                                  config_ok=self.config_problem is None)
 
     def _responding(self, i: int, now_s: float) -> bool:
         """False once rod i has lagged far behind its command for RESPONSE_TIMEOUT_S (see the constants)."""

@@ -15,9 +15,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+
+from .bounds import Bound
 
 CHI2_1DOF_Q9999 = 15.137
 """Chi-square 1-dof 0.9999 quantile: a healthy sensor is rejected once per 10⁴ frames."""
@@ -45,7 +48,8 @@ class EstimatorConfig:
     """This many rejections among the last window_frames also raise it: a noise burst that lets the odd reading
     through the gate never makes five in a row, but it cannot hide from a window."""
     timeout_s: float = 0.050
-    """Age of the last accepted measurement beyond which the sensor is timed out (5 periods)."""
+    """Age of the last accepted measurement beyond which the filter stops extrapolating; always
+    safety.Limits.sensor_timeout_s in a gateway (the config sets it, GatewayCore enforces it): one knob."""
     timing_jitter_s: float = 0.003
     """How far a reading's real sampling time may lie from the cycle that uses it (bus and loop jitter): a rod
     moving at v adds (v * jitter)^2 to the measurement variance, so a moving rod on a real bus is not gated out."""
@@ -59,6 +63,21 @@ class EstimatorConfig:
             raise ValueError("max_consecutive_rejections must be >= 1")
         if not 1 <= self.max_rejections_in_window <= self.window_frames:
             raise ValueError("need 1 <= max_rejections_in_window <= window_frames")
+
+
+BOUNDS: Mapping[str, Bound] = {
+    "measurement_std_m": Bound(1e-5, 1e-3, "0.01..1 mm, a rod sensor's noise: more widens the gate for wrong readings"),
+    "accel_psd_m2_s3": Bound(0.01, 5.0, "the rods' acceleration spectrum: more lets a jump pass as motion"),
+    "dt_s": Bound(0.5, 2.0, "the sensors' period", per="CylBoomPosition"),
+    "initial_velocity_std_m_s": Bound(0.05, 2.0, "about the rods' top speed"),
+    "nis_gate": Bound(6.63, 30.0, "χ², 1 dof: 6.63 is the 99 % point (1 % false rejections); above 30 (p < 1e-7) a "
+                                  "reading 5.5 σ off passes"),
+    "max_consecutive_rejections": Bound(1, 10, "at most 10 rejected readings (100 ms) before the fault"),
+    "window_frames": Bound(5, 100, "a window of 50 ms .. 1 s of readings"),
+    "max_rejections_in_window": Bound(1, 20, "at most 20 rejections in the window before the fault"),
+    "timing_jitter_s": Bound(1e-4, 0.02, "bus and loop jitter: more hides a wrong reading of a moving rod"),
+}
+"""Hard bounds of the filter's tuning (gateway.bounds); timeout_s is not set here but from safety.sensor_timeout_s."""
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from enum import Enum, IntEnum
 from typing import Mapping
 
 from gateway.actuators import ACTUATORS
+from gateway.bounds import Bound
 from gateway.protocol import State
 from gateway.estimator import EstimatorConfig
 from gateway.j1939 import Lamps
@@ -190,6 +191,23 @@ class Limits:
     integrity_count_max: int = 5
     """Counter saturation: recovery needs at most this many good frames."""
     occurrence_count_max: int = OCCURRENCE_COUNT_MAX
+
+
+LIMIT_BOUNDS: Mapping[str, Bound] = {
+    "joystick_timeout_s": Bound(2, 5, "more than one period, or every frame trips it; at most 5 missed periods: at "
+                                      "the diverter's 0.67 m/s, 5 × 20 ms is 67 mm on a command nobody confirms",
+                                per="BJM1"),
+    "sensor_timeout_s": Bound(2, 8, "more than one period; at most 8 missed periods: at a rod's 0.3 m/s, 8 × 10 ms is "
+                                    "24 mm of dead reckoning", per="CylBoomPosition"),
+    "startup_timeout_s": Bound(0.1, 10.0, "long enough for the nodes to boot, short enough that a missing one is "
+                                          "reported before an operator waits on it"),
+    "integrity_count_up": Bound(1, 5, "a bad frame counts at least once"),
+    "integrity_count_down": Bound(1, 5, "a good frame forgives at least once"),
+    "integrity_fault_threshold": Bound(1, 10, "at most 10 bad frames (100 ms of sensor data) before the fault"),
+    "integrity_count_max": Bound(1, 20, "recovery needs at most 20 good frames"),
+    "occurrence_count_max": Bound(1, OCCURRENCE_COUNT_MAX, "J1939 occurrence counts are 7 bits, 127 is n/a"),
+}
+"""Hard bounds of the supervisor's thresholds (gateway.bounds); the config loader refuses a value outside."""
 
 
 def limits_valid(limits: Limits) -> bool:

@@ -13,6 +13,8 @@ from gateway.config import GatewayConfig, load_config, parse_config
 from gateway.errors import ConfigError
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "gateway.example.toml"
+DERIVED = {"estimator": {"timeout_s"}}
+"""Fields a file cannot set: the estimator's timeout is safety.sensor_timeout_s."""
 
 
 def test_defaults_match_the_brief():
@@ -44,7 +46,7 @@ def test_example_config_loads_and_lists_every_field_with_its_default():
     data = tomllib.loads(EXAMPLE.read_text())
     default = GatewayConfig()
     for section in ("bus", "addresses", "loop", "buttons", "coordination", "estimator", "safety"):
-        names = {f.name for f in dataclasses.fields(getattr(default, section))}
+        names = {f.name for f in dataclasses.fields(getattr(default, section))} - DERIVED.get(section, set())
         assert set(data[section]) == names, section
         if section != "bus":
             assert getattr(cfg, section) == getattr(default, section), section
@@ -70,6 +72,17 @@ def test_example_mentions_machine_file():
     ("[estimator]\nmax_consecutive_rejections = 2.5\n", "estimator.max_consecutive_rejections", "integer"),
     ("[estimator]\nmax_consecutive_rejections = 0\n", "estimator.max_consecutive_rejections", "positive"),
     ("[safety]\njoystick_timeout_s = 0\n", "safety.joystick_timeout_s", "positive"),
+    # hard bounds: the issue's values, each refused with its range
+    ("[safety]\njoystick_timeout_s = 60\n", "safety.joystick_timeout_s",
+     "60 is outside 0.04..0.1 (2..5 periods of BJM1, 20 ms)"),
+    ("[safety]\nsensor_timeout_s = 60\n", "safety.sensor_timeout_s", "outside 0.02..0.08 (2..8 periods of"),
+    ("[safety]\nsensor_timeout_s = 0.015\n", "safety.sensor_timeout_s", "outside 0.02..0.08"),
+    ("[estimator]\nnis_gate = 1e12\n", "estimator.nis_gate", "1e+12 is outside 6.63..30"),
+    ("[estimator]\ntimeout_s = 0.05\n", "estimator.timeout_s", "safety.sensor_timeout_s"),
+    ("[estimator]\nmax_rejections_in_window = 9\nwindow_frames = 8\n", "estimator",
+     "max_rejections_in_window <= window_frames"),
+    ("[coordination]\nspeed_standard_m_s = 2.0\n", "coordination.speed_standard_m_s", "0.01..0.67"),
+    ("[loop]\nbam_gap_s = 1.0\n", "loop.bam_gap_s", "0.01..0.2"),
     ("[bus]\nbitrate = 12345\n", "bus.bitrate", "CAN bitrate"),
     ("[bus]\ninterface = 3\n", "bus.interface", "string"),
     ("[addresses]\njoystick_sa = 300\n", "addresses.joystick_sa", "0..253"),
@@ -88,6 +101,20 @@ def test_bad_fields_name_file_and_field(text, field, words):
     message = str(info.value)
     assert message.startswith(f"gw.toml: {field}")
     assert words in message
+
+
+def test_the_estimators_timeout_is_the_sensor_timeout():
+    cfg = parse_config({"safety": {"sensor_timeout_s": 0.07}}, "gw.toml")
+    assert cfg.estimator.timeout_s == cfg.safety.sensor_timeout_s == 0.07
+
+
+def test_singularity_slow_down_must_begin_below_the_machines_limit(machine):
+    from gateway.config import machine_problem
+
+    assert machine_problem(GatewayConfig(), machine) is None
+    bad = parse_config({"coordination": {"singularity_slow_condition": 50.0}}, "gw.toml")
+    err = machine_problem(bad, machine)
+    assert err is not None and str(err).startswith("gw.toml: coordination.singularity_slow_condition: 50 is outside")
 
 
 def test_integrity_threshold_above_max_is_refused():
@@ -109,3 +136,18 @@ def test_relative_machine_file_is_relative_to_the_config(tmp_path):
     cfg_file = tmp_path / "gw.toml"
     cfg_file.write_text('machine_file = "m.toml"\n')
     assert load_config(cfg_file).machine_file == str(tmp_path / "m.toml")
+
+
+def test_the_bounds_table_in_docs_is_up_to_date():
+    from gateway.config import bounds_markdown, refresh_bounds_doc
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "faults.md").read_text()
+    assert refresh_bounds_doc(doc) == doc and bounds_markdown() in doc
+
+
+def test_every_default_lies_inside_its_bounds():
+    from gateway import bounds
+    from gateway.config import BOUNDED
+
+    for section, obj, table in BOUNDED(GatewayConfig()):
+        bounds.check(obj, table, section, "<defaults>")

@@ -151,3 +151,21 @@ def test_after_a_clock_step_back_the_gateway_runs_on_the_new_time_base_once_ackn
     rig.run(0.5, PUSH)
     assert rig.state == State.ACTIVE and any(valve_spools(rig.db, rig.last.sent))
     assert rig.core.clock_steps_back == 1
+
+
+def test_a_config_built_in_code_outside_its_bounds_never_moves(machine):
+    """The bounds hold for a config built in code too: the issue's 60 s joystick timeout kept the valves at
+    (-380, -415, 549) permille 5 s after the last BJM1; now CONFIG from the first cycle and no motion at all."""
+    import dataclasses
+
+    from gateway.config import GatewayConfig
+
+    cfg = GatewayConfig()
+    bad = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, joystick_timeout_s=60.0))
+    rig = Rig(machine, config=bad)
+    rig.run(1.0, NEUTRAL)
+    rig.run(1.0, ENABLED)
+    rig.run(2.0, PUSH)
+    assert Fault.CONFIG in rig.last.report.active_faults and rig.state == State.FAULT
+    assert all(valve_spools(rig.db, c.sent) == (0, 0, 0) for c in rig.history)
+    assert "safety.joystick_timeout_s: 60 is outside 0.04..0.1" in str(rig.core.config_problem)
