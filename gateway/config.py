@@ -21,6 +21,8 @@ from .coordinator import CoordinatorConfig
 from .errors import ConfigError, read_toml
 from .estimator import BOUNDS as ESTIMATOR_BOUNDS
 from .estimator import EstimatorConfig
+from .plausibility import BOUNDS as TWIN_BOUNDS
+from .plausibility import TwinConfig
 from .safety import LIMIT_BOUNDS, Limits, limits_valid
 
 T = TypeVar("T")
@@ -89,6 +91,7 @@ class GatewayConfig:
     buttons: ButtonConfig = ButtonConfig()
     coordination: CoordinatorConfig = CoordinatorConfig()
     estimator: EstimatorConfig = EstimatorConfig()
+    twin: TwinConfig = TwinConfig()
     safety: Limits = field(default_factory=Limits)
 
     @property
@@ -151,7 +154,8 @@ def _section(cls: type[T], table: Any, source: str, name: str) -> T:
 def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
     """Build and check a GatewayConfig from parsed TOML."""
     sections = {"bus": BusConfig, "addresses": AddressConfig, "loop": LoopConfig, "buttons": ButtonConfig,
-                "coordination": CoordinatorConfig, "estimator": EstimatorConfig, "safety": Limits}
+                "coordination": CoordinatorConfig, "estimator": EstimatorConfig, "twin": TwinConfig,
+                "safety": Limits}
     top = {"machine_file", "speed_mode"}
     for key in data:
         if key not in sections and key not in top:
@@ -216,7 +220,8 @@ def _check(cfg: GatewayConfig) -> None:
 def BOUNDED(cfg: GatewayConfig) -> tuple[tuple[str, Any, dict[str, Bound] | Any], ...]:
     """(section, its values, its hard bounds) of every bounded section of a config."""
     return (("safety", cfg.safety, LIMIT_BOUNDS), ("estimator", cfg.estimator, ESTIMATOR_BOUNDS),
-            ("coordination", cfg.coordination, COORDINATION_BOUNDS), ("loop", cfg.loop, LOOP_BOUNDS))
+            ("coordination", cfg.coordination, COORDINATION_BOUNDS), ("twin", cfg.twin, TWIN_BOUNDS),
+            ("loop", cfg.loop, LOOP_BOUNDS))
 
 
 def machine_problem(cfg: GatewayConfig, machine: Any) -> ConfigError | None:

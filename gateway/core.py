@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Iterable
 
 from . import coordinator as co
+from . import plausibility as pl
 from . import safety
 from .actuators import ACTUATORS
 from .codec import (
@@ -36,11 +37,6 @@ REJECTED_KEPT = 256
 """How many of the latest rejected frames the core keeps for inspection (bounded: no growth under a flood)."""
 JOYSTICK_ERROR_RAW = 1022
 JOYSTICK_NOT_AVAILABLE_RAW = 1023
-RESPONSE_MIN_COMMAND_M_S = 0.03
-RESPONSE_MIN_SHARE = 0.25
-RESPONSE_TIMEOUT_S = 0.25
-"""A rod commanded at >= 0.03 m/s that moves at under a quarter of that, in its direction, for 0.25 s is not
-responding: a stuck valve or cylinder, or a position sensor frozen at a speed too low for its gate."""
 STROKE_TOLERANCE_M = 0.005
 """A rod reading this far outside 0..stroke is a position outside the stroke (sensor or mechanics fault)."""
 
@@ -129,8 +125,12 @@ class GatewayCore:
         self.counter_checks = [CounterCheck() for _ in range(n)]
         self.last_sensor: list[tuple[float, float] | None] = [None] * n
         self.commanded_rods: tuple[float, ...] = (0.0,) * n
-        self.response_timeout_s = RESPONSE_TIMEOUT_S
-        self.lagging_since: list[float | None] = [None] * n
+        self.twin_cfg = cfg.twin
+        self.rod_models = pl.rod_models(self.machine)
+        self.twins = [pl.RodTwin() for _ in range(n)]
+        self.twin_verdicts: tuple[pl.RodVerdict, ...] = (pl.RodVerdict(False, True, 0.0),) * n
+        self._sent_spools: tuple[int, ...] = (0,) * n
+        """The spools of the last valve frames: what the valves hold until this cycle's frames."""
         self.supervisor = safety.SupervisorState()
         self.co_state = co.CoordinatorState()
         self.mode = ActiveMode.COORDINATED
@@ -228,28 +228,32 @@ class GatewayCore:
                 neutral=js.valid and js.neutral, enable_pressed=js.pressed(b.enable),
                 mode_toggle_pressed=js.pressed(b.mode_toggle))
         sensors = []
-        for i, (est, cyl) in enumerate(zip(self.estimators, self.machine.cylinders)):
+        for est, cyl, verdict in zip(self.estimators, self.machine.cylinders, self.twin_verdicts):
             rod = est.rod_m
             in_stroke = (not est.initialised) or (-STROKE_TOLERANCE_M <= rod <= cyl.stroke_m + STROKE_TOLERANCE_M)
             sensors.append(safety.SensorInput(age_s=est.age_s(now_s), innovation_fault=est.innovation_fault,
-                                              in_stroke=in_stroke, responding=self._responding(i, now_s)))
+                                              in_stroke=in_stroke, responding=not verdict.alarm,
+                                              agrees_with_twin=verdict.agrees))
         return safety.CycleInputs(now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
                                   command_finite=command_finite, compute_ok=compute_ok, clock_ok=clock_ok,
                                   config_ok=self.config_problem is None)
 
-    def _responding(self, i: int, now_s: float) -> bool:
-        """False once rod i has lagged far behind its command for RESPONSE_TIMEOUT_S (see the constants)."""
-        cmd = self.commanded_rods[i]
-        est = self.estimators[i]
-        if abs(cmd) < RESPONSE_MIN_COMMAND_M_S or not est.initialised:
-            self.lagging_since[i] = None
-            return True
-        if math.copysign(1.0, cmd) * est.velocity_m_s >= RESPONSE_MIN_SHARE * abs(cmd):
-            self.lagging_since[i] = None
-            return True
-        if self.lagging_since[i] is None:
-            self.lagging_since[i] = now_s
-        return now_s - self.lagging_since[i] < self.response_timeout_s
+    def _check_twin(self, now_s: float, dt_s: float) -> None:
+        """The twin as a second channel (gateway.plausibility): each rod's reading against what the spools held
+        over the last cycle predict; a rod with a latched fault is also checked for agreement with the twin."""
+        cfg = self.twin_cfg
+        spools = self._sent_spools
+        targets = pl.target_velocities(self.rod_models, spools, self.machine.hydraulics.pump_capacity_l_min(
+            self.config.diverter))
+        active = self.supervisor.active
+        verdicts = []
+        for i, (twin, model, source) in enumerate(zip(self.twins, self.rod_models, safety.CYLINDERS)):
+            last = self.last_sensor[i]
+            latched = any(f.source == source for f in active)
+            reading = last[0] if last is not None and last[1] == now_s else None
+            verdicts.append(pl.step(twin, cfg, model, dt_s, spools[i], targets[i], reading, now_s, latched,
+                                    self.config.loop.cycle_s))
+        self.twin_verdicts = tuple(verdicts)
 
     def _pose(self) -> co.Pose | None:
         """The filtered pose, or None until every sensor has been seen."""
@@ -292,6 +296,7 @@ class GatewayCore:
         for est in self.estimators:
             est.predict(dt)
         events = self._receive(now_s, frames)
+        self._check_twin(now_s, dt)
         pose = self._pose()
         command = self._command()
         new_co, out, compute_ok = self._candidate(pose, command, dt)
@@ -336,7 +341,6 @@ class GatewayCore:
         self.next_status_s = self.next_counters_s = self.next_dm1_s = now_s
         self.pending_tp = deque((now_s + k * self.config.loop.bam_gap_s, f)
                                 for k, (_, f) in enumerate(self.pending_tp))
-        self.lagging_since = [None] * len(ACTUATORS)
 
     def _clock_fault(self, now_s: float) -> list[Frame]:
         """A non-finite clock reading: nothing can be timed, so NOT_FINITE, neutral, and the frames wait."""
@@ -372,8 +376,8 @@ class GatewayCore:
         """Valve frames every cycle; status, counters, DM1 (and BAM packets) when they fall due."""
         frames: list[Frame] = []
         failsafe = state == safety.State.FAULT
-        for i, s in enumerate(spools):
-            s = round(s)
+        self._sent_spools = tuple(round(s) for s in spools)
+        for i, s in enumerate(self._sent_spools):
             vs = ValveState.EXTEND if s > 0 else ValveState.RETRACT if s < 0 else ValveState.BLOCK
             frames.append(self.db.encode_valve(i, s, vs, failsafe and s == 0, self.valve_counter))
         self.valve_counter = (self.valve_counter + 1) % 16

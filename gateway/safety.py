@@ -103,7 +103,8 @@ FAULT_CLASSES: tuple[FaultClass, ...] = (
     FaultClass(FaultKind.OUT_OF_STROKE, 520280, 13, None,
                ("ROD_OUT_OF_STROKE_{NAME}", "{Title} rod position outside the cylinder stroke")),
     FaultClass(FaultKind.NOT_RESPONDING, 520290, 7, None,
-               ("NOT_RESPONDING_{NAME}", "{Title} cylinder does not follow its valve command")),
+               ("NOT_RESPONDING_{NAME}", "{Title} rod does not move as its valve command says (stalled, creeping, "
+                                         "wrong way or speed: the twin)")),
 )
 """Faults of a message source: SPN = 520200 + 10·class + source (0 joystick, 1.. the actuators)."""
 
@@ -239,7 +240,10 @@ class SensorInput:
     innovation_fault: bool = False
     in_stroke: bool = True
     responding: bool = True
-    """False when the coordinator sees the rod not following its valve command (plausibility)."""
+    """False when the twin sees the rod not moving as its valve command says (gateway.plausibility)."""
+    agrees_with_twin: bool = True
+    """False while this rod's readings do not (yet) agree with the twin's position after one of its faults
+    latched: its active faults stay present, so they cannot be acknowledged."""
 
 
 @dataclass(frozen=True)
@@ -410,6 +414,8 @@ def _conditions(state: SupervisorState, inputs: CycleInputs, limits: Limits, sta
             present.add(fault_for(FaultKind.OUT_OF_STROKE, source))
         if not s.responding:
             present.add(fault_for(FaultKind.NOT_RESPONDING, source))
+        if not s.agrees_with_twin:
+            present.update(f for f in state.active if f.source == source)
     counts, pending, integrity = _integrity(state, inputs.events, limits)
     return present | integrity, counts, pending
 
@@ -538,7 +544,11 @@ def _threshold(f: Fault, limits: Limits, est: EstimatorConfig) -> str:
                 f"(+{limits.integrity_count_up} bad, −{limits.integrity_count_down} good, "
                 f"max {limits.integrity_count_max})")
     if k == FaultKind.INNOVATION:
-        return f"{est.max_consecutive_rejections} consecutive frames with NIS > {est.nis_gate:g}"
+        return (f"{est.max_consecutive_rejections} consecutive (or {est.max_rejections_in_window} of the last "
+                f"{est.window_frames}) frames with NIS > {est.nis_gate:g}")
+    if k == FaultKind.NOT_RESPONDING:
+        return ("the twin: measured − predicted rod displacement beyond its allowance (gain, deadband and lag "
+                "tolerance, plus a floor) over 0.25 s or 4 s, at any command including zero; see docs/plausibility.md")
     return "first frame or cycle present (immediate)"
 
 
@@ -552,7 +562,8 @@ _RECOVERY = {
     FaultKind.DEVICE_ERROR: "joystick frames without error",
     FaultKind.INNOVATION: "filter reset at neutral in FAULT, then measurements accepted",
     FaultKind.OUT_OF_STROKE: "rod position back inside the stroke",
-    FaultKind.NOT_RESPONDING: "coordinator reports the cylinder responding",
+    FaultKind.NOT_RESPONDING: "the rod moves as commanded again, and its readings agree with the twin's position "
+                              "for agree_s",
     FaultKind.NOT_FINITE: "all inputs and commands finite",
     FaultKind.COMPUTE: "coordinator computes without error",
     FaultKind.CONFIG: "valid configuration loaded",

@@ -45,7 +45,7 @@ def test_example_config_loads_and_lists_every_field_with_its_default():
     cfg = load_config(EXAMPLE)
     data = tomllib.loads(EXAMPLE.read_text())
     default = GatewayConfig()
-    for section in ("bus", "addresses", "loop", "buttons", "coordination", "estimator", "safety"):
+    for section in ("bus", "addresses", "loop", "buttons", "coordination", "estimator", "twin", "safety"):
         names = {f.name for f in dataclasses.fields(getattr(default, section))} - DERIVED.get(section, set())
         assert set(data[section]) == names, section
         if section != "bus":

@@ -37,6 +37,7 @@ from gateway import safety
 from gateway.codec import JoystickFrame, RejectReason, SensorFrame
 from gateway.core import STROKE_TOLERANCE_M
 from gateway.kinematics import modes
+from gateway.plausibility import TwinConfig
 from gateway.safety import EventKind, Fault, Source, State
 from sim.operators import JoystickCommand
 
@@ -48,6 +49,7 @@ from gateway_helpers import (
 BOOM, ARM, STAND = 0, 1, 2
 DEFLECTED_NO_ENABLE = JoystickCommand(0.0, 1.0, {})
 LIMITS = safety.Limits()
+AGREE_S = TwinConfig().agree_s
 
 
 def _exceeds(age_s: float, limit_s: float) -> bool:
@@ -160,12 +162,28 @@ def _sensor_timeout(cylinder: int) -> Callable[[Rig], Injection]:
     return case
 
 
-def sensor_innovation(rig: Rig) -> Injection:
-    """The boom reading jumps by 20 mm and stays there: 5 NIS-gate rejections in a row latch the fault.
+def _without_twin(rig: Rig) -> None:
+    """Switch the twin's check off (an infinite floor: never an alarm, always agreeing), to test a rule alone."""
+    rig.core.twin_cfg = replace(rig.core.twin_cfg, floor_m=math.inf)
 
-    The gateway rests the filter at neutral in FAULT (re-initialised on the current reading), which removes
-    this cause by itself, so the 'enable while present' presses are made with the stick deflected.
+
+def sensor_step(rig: Rig) -> Injection:
+    """The boom reading steps by 20 mm and stays there: the twin sees 20 mm the valves did not command, in the
+    first stepped frame (before the NIS gate's 5 rejections). The readings then never agree with the twin's
+    position, so the presses at neutral while the step is present do nothing (the filter's reset on the
+    stepped reading no longer removes the cause)."""
+    return _frame_case(rig, lambda f: is_sensor(rig.db, f, BOOM),
+                       lambda t, f: resealed_sensor(rig.db, f, BOOM, add_m=0.020), Fault.NOT_RESPONDING_BOOM)
+
+
+def sensor_innovation(rig: Rig) -> Injection:
+    """The boom reading jumps by 20 mm and stays there: 5 NIS-gate rejections in a row latch the fault (the twin
+    switched off: it would catch the step first, see sensor_step).
+
+    The gateway rests the filter at neutral in FAULT (re-initialised on the current reading), which without the
+    twin removes this cause by itself, so the 'enable while present' presses are made with the stick deflected.
     """
+    _without_twin(rig)
     inj = _counted_case(rig, BOOM, lambda t, f: resealed_sensor(rig.db, f, BOOM, add_m=0.020),
                         Fault.SENSOR_INNOVATION_BOOM, counts_as_accepted=False)
     return replace(inj, enable_at_neutral_while_present=False)
@@ -174,9 +192,9 @@ def sensor_innovation(rig: Rig) -> Injection:
 def sensor_out_of_stroke(rig: Rig) -> Injection:
     """The boom reading drifts away smoothly (2 m/s^2 on the reading, capped at +0.25 m): the filter tracks it
     (no gate rejection) until the estimate is more than 5 mm beyond the 1120 mm stroke. The drift runs against
-    the boom's command, which the response check would catch first; it is switched off here to test this rule
-    alone (test_frozen_sensor_while_moving_is_caught tests the response check)."""
-    rig.core.response_timeout_s = math.inf
+    the boom's command, which the twin would catch first; it is switched off here to test this rule alone
+    (tests/test_plausibility.py tests the twin)."""
+    _without_twin(rig)
     t0 = rig.t
     stroke = rig.machine.cylinders[BOOM].stroke_m
     _tamper(rig, lambda f: is_sensor(rig.db, f, BOOM),
@@ -288,6 +306,7 @@ CASES: dict[str, Callable[[Rig], Injection]] = {
     "joystick-wrong-length": joystick_wrong_length,
     "sensor-timeout-boom": _sensor_timeout(BOOM),
     "sensor-timeout-stand": _sensor_timeout(STAND),
+    "sensor-step-20mm": sensor_step,
     "sensor-innovation-20mm": sensor_innovation,
     "sensor-out-of-stroke": sensor_out_of_stroke,
     "sensor-checksum": sensor_checksum,
@@ -368,7 +387,9 @@ def test_fault_stops_reports_and_latches(machine, name):
     # -- cause removed: still FAULT while deflected, and at neutral until enable -------------------------
     rig.tamper = None
     inj.undo()
-    for c in rig.run(0.1, PUSH) + _press_sequence(rig, DEFLECTED_NO_ENABLE, 1) + rig.run(0.2, NEUTRAL):
+    # the cause is gone once the readings have agreed with the twin for agree_s (gateway.plausibility)
+    for c in (rig.run(0.1 + AGREE_S, PUSH) + _press_sequence(rig, DEFLECTED_NO_ENABLE, 1)
+              + rig.run(0.2, NEUTRAL)):
         assert c.report.state == State.FAULT, (c.t, c.report.state, c.report.active_faults)
     assert rig.last.report.active_faults, "faults must stay latched until acknowledged"
     assert rig.last.report.recommendation == int(modes.Recommendation.PRESS_ENABLE)

@@ -79,7 +79,8 @@ def catalogue(limits: safety.Limits | None = None) -> tuple[FaultCase, ...]:
     n = lim.integrity_fault_threshold
     F = safety.Fault
     M, V, S = MATRIX, VCAN, SOAK
-    nis = "5 consecutive or 6 of the last 20 readings rejected by the NIS gate (data-dependent)"
+    twin_or_nis = ("a reading step beyond the twin's allowance, or 5 consecutive / 6 of the last 20 readings "
+                   "rejected by the NIS gate (data-dependent)")
     return (
         FaultCase("joystick_timeout", "joystick timeout", "drop", "joystick", {}, (F.JOYSTICK_TIMEOUT,),
                   f"age of last BJM1 > {lim.joystick_timeout_s * 1e3:g} ms: limit − 20 ms period",
@@ -92,16 +93,16 @@ def catalogue(limits: safety.Limits | None = None) -> tuple[FaultCase, ...]:
                   f"age of last accepted > {lim.sensor_timeout_s * 1e3:g} ms: limit − 10 ms period",
                   lim.sensor_timeout_s - SENSOR_PERIOD_S, harnesses=frozenset({M, V, S})),
         FaultCase("sensor_stuck", "sensor stuck at one value (arm)", "freeze", "arm", {}, (F.NOT_RESPONDING_ARM,),
-                  "rod not following its command for 250 ms (the filter follows a frozen value at this speed as "
-                  "a deceleration; faster, 5 NIS rejections catch it first)", None, 0.35,
+                  "the twin: the reading stops while the valve command moves the rod, until the residual leaves "
+                  "the short window's allowance (data-dependent: speed and model tolerance)", None, 0.25,
                   harnesses=frozenset({M, V, S})),
         FaultCase("sensor_jump", "sensor jump (boom, to 100 mm)", "out_of_range", "boom", {"rod_m": 0.1},
-                  (F.SENSOR_INNOVATION_BOOM,), "5 consecutive NIS rejections: 4 × 10 ms", 4 * SENSOR_PERIOD_S,
-                  harnesses=frozenset({M, V, S})),
+                  (F.NOT_RESPONDING_BOOM,), "first stepped frame: the twin sees motion the valves did not command "
+                  "(the NIS gate's 5 rejections follow)", 0.0, harnesses=frozenset({M, V, S})),
         FaultCase("sensor_noise", "sensor noise burst (boom, σ 20 mm)", "noise", "boom", {"std_m": 0.02, "seed": 5},
-                  (F.SENSOR_INNOVATION_BOOM,), nis, None, 0.1, harnesses=frozenset({M, V})),
+                  (F.NOT_RESPONDING_BOOM,), twin_or_nis, None, 0.1, harnesses=frozenset({M, V})),
         FaultCase("sensor_noise_5mm", "sensor noise burst (boom, σ 5 mm)", "noise", "boom",
-                  {"std_m": 0.005, "seed": 5}, (F.SENSOR_INNOVATION_BOOM,), nis, None, 0.15,
+                  {"std_m": 0.005, "seed": 5}, (F.NOT_RESPONDING_BOOM,), twin_or_nis, None, 0.15,
                   harnesses=frozenset({M, S})),
         FaultCase("checksum", "checksum errors (stand)", "bad_crc", "stand", {}, (F.CHECKSUM_STAND,),
                   f"error counter reaches {n}: {n - 1} × 10 ms", (n - 1) * SENSOR_PERIOD_S,
