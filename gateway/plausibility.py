@@ -55,12 +55,13 @@ class TwinConfig:
     lag_tolerance_s: float = 0.050
     """Lag mismatch plus timing: a velocity change of dv may show up to dv x this later or earlier in position
     (model lag 60 ms vs the real one, 3 ms bus jitter, one cycle of receive-stamp quantisation)."""
-    floor_m: float = 0.002
-    """Residual always allowed: sensor noise and quantisation (0.05 mm steps, 0.03 mm noise) with a wide margin."""
+    floor_m: float = 0.001
+    """Residual always allowed: sensor noise and quantisation (0.05 mm steps, 0.03 mm noise) with a wide margin.
+    It sets the slowest drift caught with the valves closed: floor / long window = 0.25 mm/s."""
     short_window_s: float = 0.25
     long_window_s: float = 4.0
     """The short window catches fast faults within a few cycles; the long one slow ones (a drift of 1 mm/s with
-    the valves closed reaches the floor in 2 s)."""
+    the valves closed reaches the floor in 1 s)."""
     agree_s: float = 0.5
     """After a fault, readings must agree with the twin's position this long before the fault may clear."""
 

@@ -16,6 +16,17 @@ a frozen value, noise, a bad counter, an out-of-range value; bad_crc alone leave
     wrong_length    all             length (7)                       frame truncated
     counter_repeat  sensors         -                                counter held at its first value
     counter_skip    sensors         skip (1)                         each frame's counter jumps by 1 + skip
+    offset          sensors         offset_m (0.01)                  offset_m added to the rod value
+    drift           sensors         rate_m_s (0.005), cap_m (1.5)    rate_m_s x time in the window added (at most cap_m)
+    gain            sensors         gain (1.1)                       the rod's motion since the window began x gain
+    button          joystick        button (1), state (2)            that BJM1 button reports state (2 error, 3 n/a)
+    stuck_valve     sections        spool_permille (0)               the valve section holds this spool, whatever
+                                                                     the setpoints say (the machine, not a frame)
+    creep           sections        rate_m_s (0.005)                 the rod moves at rate_m_s with no flow (a
+                                                                     leaking cylinder or load-holding valve)
+
+The sensor kinds change what the sensor reports; stuck_valve and creep change the machine itself (the node
+applies them through spools() and creep_m_s()), so the sensor reports them truthfully.
 """
 
 from __future__ import annotations
@@ -45,13 +56,24 @@ class InjectionKind(str, enum.Enum):
     WRONG_LENGTH = "wrong_length"
     COUNTER_REPEAT = "counter_repeat"
     COUNTER_SKIP = "counter_skip"
+    OFFSET = "offset"
+    DRIFT = "drift"
+    GAIN = "gain"
+    BUTTON = "button"
+    STUCK_VALVE = "stuck_valve"
+    CREEP = "creep"
 
 
 TIME_EPS_S = 1e-9
 """A delayed frame is due when now is within this of its time (float sums like 0.1 + 0.05)."""
 SENSOR_TARGETS: tuple[str, ...] = actuators.NAMES
 TARGETS: tuple[str, ...] = ("joystick", *SENSOR_TARGETS, "sensors")
-SENSOR_ONLY = frozenset({InjectionKind.FREEZE, InjectionKind.NOISE, InjectionKind.COUNTER_REPEAT, InjectionKind.COUNTER_SKIP})
+SENSOR_ONLY = frozenset({InjectionKind.FREEZE, InjectionKind.NOISE, InjectionKind.COUNTER_REPEAT, InjectionKind.COUNTER_SKIP,
+                         InjectionKind.OFFSET, InjectionKind.DRIFT, InjectionKind.GAIN, InjectionKind.STUCK_VALVE,
+                         InjectionKind.CREEP})
+JOYSTICK_ONLY = frozenset({InjectionKind.BUTTON})
+MACHINE_KINDS = frozenset({InjectionKind.STUCK_VALVE, InjectionKind.CREEP})
+"""Faults of the machine (valve section, cylinder), not of a frame: applied by the node, not by apply()."""
 PARAMS: Mapping[InjectionKind, frozenset[str]] = {
     InjectionKind.DROP: frozenset(),
     InjectionKind.DELAY: frozenset({"delay_s"}),
@@ -62,6 +84,12 @@ PARAMS: Mapping[InjectionKind, frozenset[str]] = {
     InjectionKind.WRONG_LENGTH: frozenset({"length"}),
     InjectionKind.COUNTER_REPEAT: frozenset(),
     InjectionKind.COUNTER_SKIP: frozenset({"skip"}),
+    InjectionKind.OFFSET: frozenset({"offset_m"}),
+    InjectionKind.DRIFT: frozenset({"rate_m_s", "cap_m"}),
+    InjectionKind.GAIN: frozenset({"gain"}),
+    InjectionKind.BUTTON: frozenset({"button", "state"}),
+    InjectionKind.STUCK_VALVE: frozenset({"spool_permille"}),
+    InjectionKind.CREEP: frozenset({"rate_m_s"}),
 }
 SENSOR_MESSAGE = {"boom": "CylBoomPosition", "arm": "CylArmPosition", "stand": "CylStandPosition"}
 
@@ -82,6 +110,8 @@ class FaultSpec:
             raise ValueError(f"fault target {self.target!r}: expected one of {', '.join(TARGETS)}")
         if self.kind in SENSOR_ONLY and self.target == "joystick":
             raise ValueError(f"fault {self.kind.value} applies to sensors only, not the joystick")
+        if self.kind in JOYSTICK_ONLY and self.target != "joystick":
+            raise ValueError(f"fault {self.kind.value} applies to the joystick only, not {self.target}")
         if not self.t_end_s > self.t_start_s >= 0.0:
             raise ValueError(f"fault window {self.t_start_s:g}..{self.t_end_s:g} s: need 0 <= start < end")
         unknown = set(self.params) - PARAMS[self.kind]
@@ -174,7 +204,7 @@ class FaultInjector:
             fate = "send"
             changed_by: list[int] = []
             for i, spec in enumerate(self.faults):
-                if not spec.active(now_s):
+                if not spec.active(now_s) or spec.kind in MACHINE_KINDS:
                     continue
                 target = self._ids(spec).get(frame.arbitration_id)
                 if target is None:
@@ -192,20 +222,20 @@ class FaultInjector:
                 if target == "joystick":
                     data = self._joystick(spec, data)
                     continue
-                data, draws = self._sensor(spec, (i, frame.arbitration_id), target, data, held, draws)
+                data, draws = self._sensor(spec, (i, frame.arbitration_id), target, data, held, draws, now_s)
             for i in changed_by:
                 affected[i] += 1
             if fate == "send":
                 out.append(Frame(frame.arbitration_id, bytes(data)))
         for i, spec in enumerate(self.faults):
             if not spec.active(now_s) and spec.kind in (InjectionKind.FREEZE, InjectionKind.COUNTER_REPEAT,
-                                                        InjectionKind.COUNTER_SKIP):
+                                                        InjectionKind.COUNTER_SKIP, InjectionKind.GAIN):
                 for key in [k for k in held if k[0] == i]:
                     del held[key]
         return InjectorState(tuple(delayed), held, tuple(affected), draws), out
 
     def _sensor(self, spec: FaultSpec, key: tuple[int, int], target: str, data: bytearray,
-                held: dict[tuple[int, int], int], draws: int) -> tuple[bytearray, int]:
+                held: dict[tuple[int, int], int], draws: int, now_s: float) -> tuple[bytearray, int]:
         """Sensor faults: change the content (re-sealing the CRC) or break the frame on purpose."""
         kind = spec.kind
         if kind is InjectionKind.BAD_CRC:
@@ -220,6 +250,18 @@ class FaultInjector:
         if kind is InjectionKind.FREEZE:
             held.setdefault(key, _rod_raw(data))
             _set_rod_raw(data, held[key])
+        elif kind in (InjectionKind.OFFSET, InjectionKind.DRIFT, InjectionKind.GAIN):
+            step_m = self._rod_scale_m(target)
+            raw = _rod_raw(data)
+            if kind is InjectionKind.OFFSET:
+                add_m = float(spec.params.get("offset_m", 0.01))
+            elif kind is InjectionKind.DRIFT:
+                add_m = min(float(spec.params.get("rate_m_s", 0.005)) * (now_s - spec.t_start_s),
+                            float(spec.params.get("cap_m", ROD_MAX_M)))
+            else:
+                held.setdefault(key, raw)
+                add_m = (float(spec.params.get("gain", 1.1)) - 1.0) * (raw - held[key]) * step_m
+            _set_rod_raw(data, min(max(raw + round(add_m / step_m), 0), round(ROD_MAX_M / step_m)))
         elif kind is InjectionKind.NOISE:
             rng = random.Random(int(spec.params.get("seed", 0)) * 1_000_003 + draws)
             draws += 1
@@ -243,6 +285,24 @@ class FaultInjector:
         data[7] = frame_crc(parse_id(key[1]).pgn, bytes(data))
         return data, draws
 
+    def spools(self, now_s: float, spools: tuple[int, int, int]) -> tuple[int, int, int]:
+        """The spools the valve sections hold: a stuck section holds its stuck spool."""
+        out = list(spools)
+        for spec in self.faults:
+            if spec.kind is InjectionKind.STUCK_VALVE and spec.active(now_s):
+                for t in spec.targets():
+                    out[SENSOR_TARGETS.index(t)] = int(spec.params.get("spool_permille", 0))
+        return out[0], out[1], out[2]
+
+    def creep_m_s(self, now_s: float) -> tuple[float, float, float]:
+        """Each rod's uncommanded velocity (a leaking cylinder) at now_s."""
+        out = [0.0, 0.0, 0.0]
+        for spec in self.faults:
+            if spec.kind is InjectionKind.CREEP and spec.active(now_s):
+                for t in spec.targets():
+                    out[SENSOR_TARGETS.index(t)] += float(spec.params.get("rate_m_s", 0.005))
+        return out[0], out[1], out[2]
+
     def _rod_scale_m(self, target: str) -> float:
         """Metres per raw bit of the rod extension signal (0.05 mm)."""
         message = self.db.db.get_message_by_name(SENSOR_MESSAGE[target])
@@ -260,6 +320,12 @@ class FaultInjector:
         decoded = self.db.decode(self.db.ids["BJM1"], bytes(data)) if len(data) == 8 else None
         if not isinstance(decoded, JoystickFrame):
             return data
+        if spec.kind is InjectionKind.BUTTON:
+            buttons = list(decoded.buttons)
+            buttons[int(spec.params.get("button", 1)) - 1] = int(spec.params.get("state", 2))
+            frame = self.db.encode_joystick(decoded.x, decoded.y, buttons=buttons, x_detent=decoded.x_detent,
+                                            y_detent=decoded.y_detent)
+            return bytearray(frame.data)
         raw = int(spec.params.get("raw", 1022))
         axis = str(spec.params.get("axis", "both"))
         frame = self.db.encode_joystick(

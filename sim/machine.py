@@ -114,6 +114,15 @@ def step(state: SimMachine, dt_s: float, spool_permille: Triple,
     return replace(state, extension_m=tuple(ext), velocity_m_s=tuple(vel), flow_l_min=flows, pump_scale=scale)
 
 
+def creep(state: SimMachine, dt_s: float, rate_m_s: Triple) -> SimMachine:
+    """Rods moving with no flow (a leaking cylinder or load-holding valve), inside their strokes."""
+    if not any(rate_m_s):
+        return state
+    ext = tuple(min(max(x + r * dt_s, 0.0), c.stroke_m)
+                for x, r, c in zip(state.extension_m, rate_m_s, state.params.machine.cylinders))
+    return replace(state, extension_m=ext)  # type: ignore[arg-type]
+
+
 def pose(state: SimMachine) -> MachinePose:
     """The true pose from the rods through the kinematic layer: lengths -> joint angles -> forward map."""
     machine = state.params.machine

@@ -164,9 +164,13 @@ class SimNode:
         self.valves, self.spools = valves.outputs(self.valves, now_s)
         elapsed = now_s - self._last_s
         if elapsed > 0.0:
+            fault_now = self._fault_clock_s(now_s)
+            held = self.injector.spools(fault_now, self.spools) if self.injector.faults else self.spools
             n = max(1, math.ceil(elapsed / cfg.max_substep_s - 1e-9))
             for _ in range(n):
-                self.machine = mach.step(self.machine, elapsed / n, self.spools, cfg.pump_capacity_l_min)
+                self.machine = mach.step(self.machine, elapsed / n, held, cfg.pump_capacity_l_min)
+            if self.injector.faults:
+                self.machine = mach.creep(self.machine, elapsed, self.injector.creep_m_s(fault_now))
             self._last_s = now_s
         out: list[Frame] = []
         if now_s + TIME_EPS_S >= self._tick_s(self._sensor_tick, cfg.sensor_period_s):

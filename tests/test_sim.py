@@ -367,12 +367,47 @@ JOY_ID = DB.ids["BJM1"]
 
 
 def test_every_fault_leaves_frames_alone_outside_its_window(machine):
+    from sim.faults import JOYSTICK_ONLY
+
     for kind in InjectionKind:
-        spec = FaultSpec(kind, "boom", 0.1, 0.2)
+        spec = FaultSpec(kind, "joystick" if kind in JOYSTICK_ONLY else "boom", 0.1, 0.2)
         rows, _ = run_injector(machine, spec)
         for t, sent, out in rows:
             if t < 0.1 or (t >= 0.2 + 0.06):
                 assert out == sent, (kind, t)
+
+
+@pytest.mark.parametrize("text, expect_mm", [
+    ("offset:boom:0.1:0.3:offset_m=0.01", lambda t, x0: x0 + 10.0),
+    ("drift:boom:0.1:0.3:rate_m_s=0.1", lambda t, x0: x0 + 100.0 * (t - 0.1)),
+    ("drift:boom:0.1:0.3:rate_m_s=0.1,cap_m=0.005", lambda t, x0: x0 + min(100.0 * (t - 0.1), 5.0)),
+])
+def test_offset_and_drift_add_to_the_reading_in_their_window(machine, text, expect_mm):
+    rows, _ = run_injector(machine, parse_fault(text))
+    db = GatewayDatabase()
+    for t, sent, out in rows:
+        a = [db.decode(f.arbitration_id, f.data) for f in sent if f.arbitration_id == BOOM_ID][0]
+        b = [db.decode(f.arbitration_id, f.data) for f in out if f.arbitration_id == BOOM_ID][0]
+        want = expect_mm(t, a.rod_m * 1e3) if 0.1 <= t < 0.3 else a.rod_m * 1e3
+        assert b.rod_m * 1e3 == pytest.approx(want, abs=0.05), (text, t)
+
+
+def test_button_fault_sets_one_button_state_and_leaves_the_axes(machine):
+    db = GatewayDatabase()
+    inj = FaultInjector(db, machine, (parse_fault("button:joystick:0:1:button=2,state=3"),))
+    st, out = inj.apply(inj.start(), 0.5, [db.encode_joystick(0.1, -0.2, buttons={1: 1, 2: 1})])
+    d = db.decode(out[0].arbitration_id, out[0].data)
+    assert d.buttons[:3] == (1, 3, 0) and (d.x, d.y) == pytest.approx((0.1, -0.2))
+    with pytest.raises(ValueError, match="joystick only"):
+        parse_fault("button:boom:0:1")
+
+
+def test_stuck_valve_and_creep_act_on_the_machine_not_the_frames(machine):
+    inj = FaultInjector(GatewayDatabase(), machine, (parse_fault("stuck_valve:arm:1:2:spool_permille=300"),
+                                                     parse_fault("creep:stand:1:2:rate_m_s=0.004")))
+    assert inj.spools(0.5, (100, 200, 300)) == (100, 200, 300)
+    assert inj.spools(1.5, (100, 200, 300)) == (100, 300, 300)
+    assert inj.creep_m_s(1.5) == (0.0, 0.0, 0.004) and inj.creep_m_s(2.5) == (0.0, 0.0, 0.0)
 
 
 def test_drop_and_delay(machine):
