@@ -10,11 +10,14 @@ Frame bytes a bus would carry): the SimNode steps every 2 ms with the valve fram
 
 The operator (verification.faultmatrix.RecoveringOperator, cycling) repeats approach 3.8 -> 8.0 m and return;
 after a fault it does what the cab display asks (neutral, enable, enable) and goes back home. Between cycles
-the driver re-homes the machine: at rest, the rods creep (0.1 mm per cycle, well inside the estimator's gate)
-to the exact start state, then, on a cycle number that is a multiple of 16 (so every rolling counter has the
-same phase), the sensor noise is re-seeded with the cycle's seed and, 1.6 s later, the next cycle starts.
-So two fault-free cycles with the same seed start from the same sim state: their valve-frame streams (full
-bytes, counter and CRC included) must hash equal. Fault-free cycles use seeds 1000..1002 in turn; a seeded
+the driver re-homes the machine: at rest, the rods creep (0.1 mm per cycle) to the exact start state. That is
+motion with every valve closed, which the gateway's twin (gateway/plausibility.py) flags as it should, so the
+gateway is then power-cycled (a fresh GatewayCore, as after a service move; counted). On a cycle number that
+is a multiple of 16 (so every rolling counter of the sim has the same phase), the sensor noise is re-seeded
+with the cycle's seed and, 1.6 s later, the next cycle starts. So two fault-free cycles with the same seed
+start from the same sim and gateway state: their valve-frame streams (full bytes, counter and CRC included)
+must hash equal. One process runs the whole soak, so RSS growth covers every module; a leak held inside one
+GatewayCore instance would be reset with it each cycle (a long-lived core without re-homing is not soaked). Fault-free cycles use seeds 1000..1002 in turn; a seeded
 schedule gives about one cycle in three a fault (kind, target, time and duration drawn at random).
 
 Checked: RSS (/proc/self/statm) and tracemalloc (with --tracemalloc; about 6x slower with the default one frame,
@@ -50,7 +53,7 @@ from gateway.config import GatewayConfig  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
 from verification.faultmatrix import RecoveringOperator  # noqa: E402
 from gateway.kinematics import load_machine  # noqa: E402
-from gateway.safety import State  # noqa: E402
+from gateway.safety import FaultKind, State  # noqa: E402
 from sim.faults import FaultInjector, FaultSpec  # noqa: E402
 from sim.operators import _enter  # noqa: E402
 from sim.scenarios import build_node  # noqa: E402
@@ -120,6 +123,12 @@ class Soak:
         self.faults_recovered = 0
         self.faults_no_effect = 0
         self.stuck = 0
+        self.power_cycles = 0
+        self.twin_max_ratio = 0.0
+        """The largest residual / allowance of the twin in a fault-free cycle: the false-alarm margin."""
+        self.twin_max_at: tuple[int, float] = (0, 0.0)
+        self.twin_false_alarms = 0
+        """Cycles of fault-free approach cycles with a NOT_RESPONDING fault active (each one a false alarm)."""
         self.by_kind: dict[str, list[int]] = {}
         self.missed_valve_steps = 0
         self.max_setpoint_gap_s = 0.0
@@ -240,6 +249,13 @@ class Soak:
             if self.phase in ("first", "run"):
                 if state == State.FAULT:
                     self.cycle_had_fault_state = True
+                if self.phase == "run" and self.cycle_fault is None:
+                    ratio = max(v.ratio for v in self.core.twin_verdicts)
+                    if ratio > self.twin_max_ratio:
+                        self.twin_max_ratio, self.twin_max_at = ratio, (self.cycle_no, round(t - self.cycle_start_k
+                                                                                             * CYCLE_S, 2))
+                    if any(f.kind is FaultKind.NOT_RESPONDING for f in self.core.report.active_faults):
+                        self.twin_false_alarms += 1
                 if self.phase == "run":
                     self.cycle_hash.update((k - self.cycle_start_k).to_bytes(4, "little"))
                     for f in valves:
@@ -262,6 +278,10 @@ class Soak:
                     pass
                 self.cycle_seed = REFERENCE_SEEDS[self.faultfree % len(REFERENCE_SEEDS)]
                 node.rng = np.random.default_rng(self.cycle_seed)
+                # the re-homing moved the rods with every valve closed, which the twin rightly flags: the
+                # machine is power-cycled, as after a service move, and the next cycle starts from a fresh boot
+                self.core = self.rig.core = GatewayCore(config, self.machine)
+                self.power_cycles += 1
                 self.settle_left = SETTLE_CYCLES
                 self.phase = "rest_settle"
             elif self.phase == "rest_settle":
@@ -351,7 +371,12 @@ def report(s: Soak, hours: float, command: str) -> str:
              f"| longest gap between setpoints at the sim | {s.max_setpoint_gap_s * 1e3:.1f} ms |",
              f"| faults injected / raised FAULT / recovered by neutral + enable / no effect | {s.faults_injected} / "
              f"{s.faults_raised} / {s.faults_recovered} / {s.faults_no_effect} |",
-             f"| cycles stuck (> {STUCK_S:g} s, gateway power-cycled) | {s.stuck} |"]
+             f"| cycles stuck (> {STUCK_S:g} s, gateway power-cycled) | {s.stuck} |",
+             f"| gateway power-cycled after re-homing (the twin flags the uncommanded move) | {s.power_cycles} |",
+             f"| twin (plausibility) false alarms: gateway cycles with NOT_RESPONDING in fault-free approach cycles "
+             f"| {s.twin_false_alarms} |",
+             f"| twin margin: largest residual / allowance in fault-free approach cycles (alarm above 1) | "
+             f"{s.twin_max_ratio:.2f} (approach cycle {s.twin_max_at[0]}, {s.twin_max_at[1]:g} s into it) |"]
     if s.use_tracemalloc:
         t_mem = [b for _, _, b in s.samples]
         lines.append(f"| tracemalloc traced start / after warm-up / end | {t_mem[0] / 2**20:.2f} / "
