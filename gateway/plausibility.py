@@ -10,7 +10,7 @@ compares that with how far the rod's sensor says it moved, at every commanded sp
     allowance   over the same window: gain_tolerance x |predicted displacement|
                 + deadband velocity uncertainty x time with the spool open (0 with the valve closed)
                 + lag_tolerance_s x |change of the predicted velocity|        (lag and timing mismatch)
-    alarm       |residual| > allowance + floor_m, in the short window (fast faults) or the long one (slow ones)
+    alarm       |residual| > allowance + floor_m in any of three windows (0.25 s, 1 s, 4 s: fast to slow faults)
 
 A rod that does not move when commanded, moves when not commanded (a drifting sensor, a creeping cylinder, a
 leaking load-holding valve), moves the wrong way or at the wrong speed, or whose reading steps, makes the
@@ -46,12 +46,14 @@ class TwinConfig:
 
     lag_s: float = 0.060
     """The rods' velocity lag the model assumes (first order)."""
-    gain_tolerance: float = 0.15
-    """How far a section's true flow gain may lie from the model's: ±15 % (valve and pump tolerance,
-    oil temperature; the simulated machine's sections are 0.94 / 1.05 / 0.97)."""
-    deadband_tolerance_permille: float = 20.0
-    """How far a section's true deadband may lie from the machine file's (the simulated one: 90 vs 80 ‰): with the
-    spool open, the rod may move this share of full-spool travel slower or faster than the model says."""
+    gain_tolerance: float = 0.08
+    """How far a section's true flow gain may lie from the model's: ±8 % (the simulated machine's sections are
+    0.94 / 1.05 / 0.97; a real machine whose sections differ more needs its machine file calibrated, or this
+    widened at the cost of coverage: docs/plausibility.md)."""
+    deadband_tolerance_permille: float = 12.0
+    """How far a section's true deadband may lie from the machine file's (the simulated one: 90 vs 80 ‰, so 12 ‰
+    leaves a fifth in hand): with the spool open, the rod may move this share of full-spool flow slower or faster
+    than the model says."""
     lag_tolerance_s: float = 0.050
     """Lag mismatch plus timing: a velocity change of dv may show up to dv x this later or earlier in position
     (model lag 60 ms vs the real one, 3 ms bus jitter, one cycle of receive-stamp quantisation)."""
@@ -59,9 +61,11 @@ class TwinConfig:
     """Residual always allowed: sensor noise and quantisation (0.05 mm steps, 0.03 mm noise) with a wide margin.
     It sets the slowest drift caught with the valves closed: floor / long window = 0.25 mm/s."""
     short_window_s: float = 0.25
+    medium_window_s: float = 1.0
     long_window_s: float = 4.0
-    """The short window catches fast faults within a few cycles; the long one slow ones (a drift of 1 mm/s with
-    the valves closed reaches the floor in 1 s)."""
+    """The short window catches fast faults within a few cycles, the medium one a slow drift soon after a motion
+    stops (its allowance has left the window after 1 s), the long one the slowest (a drift of 1 mm/s with the
+    valves closed reaches the floor in 1 s, 0.25 mm/s in the 4 s window)."""
     agree_s: float = 0.5
     """After a fault, readings must agree with the twin's position this long before the fault may clear."""
 
@@ -73,6 +77,7 @@ BOUNDS: Mapping[str, Bound] = {
     "lag_tolerance_s": Bound(0.0, 0.2, "at most 200 ms of timing mismatch"),
     "floor_m": Bound(0.0002, 0.01, "0.2..10 mm: the sensors' noise, and never more than a CGD error of ~0.1 m"),
     "short_window_s": Bound(0.05, 1.0, "a few cycles .. 1 s"),
+    "medium_window_s": Bound(0.2, 4.0, "between the short and the long window"),
     "long_window_s": Bound(1.0, 10.0, "1..10 s"),
     "agree_s": Bound(0.1, 5.0, "long enough to see a reading hold, short enough for an operator"),
 }
@@ -143,6 +148,13 @@ class RodVerdict:
     """The larger |residual| / (allowance + floor) of the two windows: the margin (alarm above 1)."""
 
 
+def _rebase(twin: RodTwin) -> None:
+    """Forget the windows' sums: after a recovery the residual counts from the agreed readings on."""
+    twin.history.clear()
+    twin.cum_residual_m = twin.cum_allowance_m = 0.0
+    twin.unmatched_m = 0.0
+
+
 def _window(twin: RodTwin, cycles: int) -> tuple[float, float]:
     """(residual, allowance) summed over the last `cycles` cycles (fewer at start-up)."""
     h = twin.history
@@ -181,18 +193,25 @@ def step(twin: RodTwin, cfg: TwinConfig, model: RodModel, dt_s: float, spool_per
         twin.reading_m, twin.unmatched_m = reading_m, 0.0
     n_long = max(1, round(cfg.long_window_s / cycle_s))
     n_short = max(1, round(cfg.short_window_s / cycle_s))
+    n_medium = max(1, round(cfg.medium_window_s / cycle_s))
     twin.history.append((twin.cum_residual_m, twin.cum_allowance_m))
     while len(twin.history) > n_long + 1:
         twin.history.popleft()
     ratio = 0.0
-    for n in (n_short, n_long):
+    for n in (n_short, n_medium, n_long):
         r, a = _window(twin, n)
         ratio = max(ratio, abs(r) / (a + cfg.floor_m))
     alarm = ratio > 1.0
     if not latched:
+        if twin.ref_m is not None:
+            _rebase(twin)                               # recovered: the windows start over at agreed readings
+            ratio, alarm = 0.0, False
         twin.ref_m, twin.agree_since_s = None, None
         twin.verdict = RodVerdict(alarm, True, ratio)
         return twin.verdict
+    # a fault of this rod is latched: agreement with the twin's position decides, not the windows (they still
+    # hold the fault's own steps, which would alarm again as each one leaves a window)
+    alarm = False
     if twin.ref_m is None:
         r, a = _window(twin, n_short)
         twin.ref_m = twin.reading_m + twin.unmatched_m - r

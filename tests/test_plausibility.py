@@ -173,5 +173,5 @@ def test_the_twin_rests_quiet_on_a_healthy_machine_with_its_model_mismatch(machi
         for c in rig.run(seconds, command):
             assert c.report.state != State.FAULT, c.report.active_faults
             worst = max(worst, max(v.ratio for v in rig.core.twin_verdicts))
-    assert worst < 0.6, worst
+    assert worst < 0.8, worst
     print(f"healthy approach and return: largest residual / allowance {worst:.2f}")
