@@ -494,6 +494,9 @@ COLOURS = {"boom": "tab:green", "arm": "tab:blue", "stand": "tab:gray"}
 def write_plot(analysis: Analysis, path: str | Path) -> None:
     """PNG of rod velocities, rod accelerations and pump flow against CGD displacement (the paper's Fig. 3-5),
     flagged sections shaded and labelled. Uses the Agg canvas directly, leaving pyplot's state alone."""
+    from .errors import require_plotting
+
+    require_plotting("gateway analyze --plot")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

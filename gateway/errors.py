@@ -24,6 +24,16 @@ class ConfigError(InputError):
     """A machine or gateway configuration file (TOML) that cannot be used."""
 
 
+def require_plotting(what: str) -> None:
+    """Raise InputError (exit 2) naming the option when matplotlib, the optional `plots` extra, is missing."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise InputError(what, None, "plots need matplotlib, which the crane's install leaves out: "
+                                     "pip install 'lp19-gateway[plots]' (make bench does), or run without "
+                                     "plots") from None
+
+
 class WorkspaceError(ValueError):
     """A requested CGD position or motion the mechanism cannot realise (out of reach, singular)."""
 

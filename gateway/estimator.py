@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from .bounds import Bound
 
@@ -89,7 +88,7 @@ class UpdateResult:
 
 
 def column_z(rod_m: float | np.ndarray) -> np.ndarray:
-    """Return a scalar measurement as the (1, 1) column filterpy needs; a 1-D z corrupts x."""
+    """Return a scalar measurement as the (1, 1) column filterpy needs (a 1-D z silently corrupts its x)."""
     z = np.asarray(rod_m, dtype=float)
     if z.size != 1:
         raise ValueError(f"one rod position expected, got shape {z.shape}")
@@ -154,19 +153,25 @@ def update_2state(x: np.ndarray, P: np.ndarray, z_m: float, r_m2: float) -> None
 
 
 class CylinderEstimator:
-    """Kalman filter of one rod's position and velocity with NIS gating and fault latching."""
+    """Kalman filter of one rod's position and velocity with NIS gating and fault latching.
+
+    The state x (2, 1) and covariance P (2, 2) are plain arrays, advanced by the closed forms above; the tests
+    prove every step equal to filterpy's KalmanFilter with F = transition(dt), Q = process_noise(dt) and
+    H = [1, 0], R = the gated measurement variance (the way codec.RawLayout is proven equal to cantools).
+    """
 
     def __init__(self, config: EstimatorConfig = EstimatorConfig()) -> None:
         self.config = config
-        self._kf = KalmanFilter(dim_x=2, dim_z=1)
-        self._kf.H = np.array([[1.0, 0.0]])
+        self.x = np.zeros((2, 1))
+        """State: rod position (m) and velocity (m/s)."""
+        self.P = np.eye(2)
+        """State covariance."""
+        self.last_r_m2 = config.measurement_std_m**2
+        """Measurement variance of the last accepted update (the noise plus the timing-jitter term)."""
         self._r0 = config.measurement_std_m**2
-        self._kf.R = np.array([[self._r0]])
         self._since_accept_s = 0.0
         self._model_dt_s = config.dt_s
-        self._kf.F = transition(config.dt_s)
-        self._kf.Q = process_noise(config.dt_s, config.accel_psd_m2_s3)
-        self._q = _entries(self._kf.Q)
+        self._q = _entries(process_noise(config.dt_s, config.accel_psd_m2_s3))
         self._initialised = False
         self._rejections = 0
         self._recent: deque[bool] = deque(maxlen=config.window_frames)
@@ -177,9 +182,8 @@ class CylinderEstimator:
         """(Re-)initialise at a measured position, at rest, clearing rejections and the fault."""
         if not (math.isfinite(rod_m) and math.isfinite(now_s)):
             raise ValueError("reset needs a finite rod position and time")
-        self._kf.x = np.array([[float(rod_m)], [0.0]])
-        self._kf.P = np.diag([self.config.measurement_std_m**2,
-                              self.config.initial_velocity_std_m_s**2])
+        self.x = np.array([[float(rod_m)], [0.0]])
+        self.P = np.diag([self.config.measurement_std_m**2, self.config.initial_velocity_std_m_s**2])
         self._initialised = True
         self._rejections = 0
         self._recent.clear()
@@ -195,15 +199,12 @@ class CylinderEstimator:
             return
         self._since_accept_s += dt_s
         if self._fault or self._since_accept_s > self.config.timeout_s:
-            self._kf.x[1, 0] = 0.0
+            self.x[1, 0] = 0.0
             return
-        kf = self._kf
         if dt_s != self._model_dt_s:
             self._model_dt_s = dt_s
-            kf.F = transition(dt_s)
-            kf.Q = process_noise(dt_s, self.config.accel_psd_m2_s3)
-            self._q = _entries(kf.Q)
-        predict_2state(kf.x, kf.P, dt_s, self._q)
+            self._q = _entries(process_noise(dt_s, self.config.accel_psd_m2_s3))
+        predict_2state(self.x, self.P, dt_s, self._q)
 
     def update(self, rod_m: float | np.ndarray, now_s: float) -> UpdateResult:
         """Gate a measurement on its NIS; only an accepted one touches the state."""
@@ -213,7 +214,7 @@ class CylinderEstimator:
                 self.reset(z_m, now_s)
                 return UpdateResult(True, 0.0)
             return self._reject(math.inf)
-        x, P = self._kf.x, self._kf.P
+        x, P = self.x, self.P
         (x0,), (x1,) = x.tolist()
         y = z_m - x0
         jitter_m = x1 * self.config.timing_jitter_s
@@ -221,7 +222,7 @@ class CylinderEstimator:
         nis = y * y / (P[0, 0] + r)
         if self._fault or not math.isfinite(nis) or nis > self.config.nis_gate:
             return self._reject(nis if math.isfinite(nis) else math.inf)
-        self._kf.R[0, 0] = r
+        self.last_r_m2 = r
         update_2state(x, P, z_m, r)
         self._rejections = 0
         self._recent.append(False)
@@ -246,17 +247,17 @@ class CylinderEstimator:
     @property
     def rod_m(self) -> float:
         """Estimated rod position (m); NaN before initialisation."""
-        return float(self._kf.x[0, 0]) if self._initialised else math.nan
+        return float(self.x[0, 0]) if self._initialised else math.nan
 
     @property
     def velocity_m_s(self) -> float:
         """Estimated rod velocity (m/s); NaN before initialisation."""
-        return float(self._kf.x[1, 0]) if self._initialised else math.nan
+        return float(self.x[1, 0]) if self._initialised else math.nan
 
     @property
     def position_std_m(self) -> float:
         """One-sigma position uncertainty (m) of the current estimate."""
-        return math.sqrt(self._kf.P[0, 0]) if self._initialised else math.inf
+        return math.sqrt(self.P[0, 0]) if self._initialised else math.inf
 
     @property
     def consecutive_rejections(self) -> int:

@@ -172,10 +172,10 @@ def test_1d_column_and_scalar_z_give_identical_state(seed):
         for est, zk in zip(ests, (float(z[k]), np.array([z[k]]), np.array([[z[k]]]))):
             est.predict(DT_S)
             est.update(zk, k * DT_S)
-        assert ests[0]._kf.x.shape == (2, 1)
+        assert ests[0].x.shape == (2, 1)
         for est in ests[1:]:
-            np.testing.assert_array_equal(est._kf.x, ests[0]._kf.x)
-            np.testing.assert_array_equal(est._kf.P, ests[0]._kf.P)
+            np.testing.assert_array_equal(est.x, ests[0].x)
+            np.testing.assert_array_equal(est.P, ests[0].P)
 
 
 def test_column_z_refuses_more_than_one_value():
@@ -261,14 +261,15 @@ def test_closed_form_predict_update_match_filterpy(seed):
 
 
 def test_estimator_state_matches_a_plain_filterpy_filter():
-    """CylinderEstimator's _kf x, P, R, F and Q equal a filterpy filter run with the same matrices."""
+    """CylinderEstimator's state and covariance equal filterpy's KalmanFilter run with F = transition(dt),
+    Q = process_noise(dt), H = [1, 0] and R = the gated variance, step by step (the reference implementation)."""
     cfg = EstimatorConfig()
     est = CylinderEstimator(cfg)
     z = ramp_measurements(0.3, 300, 7)
     est.reset(float(z[0]), 0.0)
     ref = KalmanFilter(dim_x=2, dim_z=1)
     ref.H = np.array([[1.0, 0.0]])
-    ref.x, ref.P = est._kf.x.copy(), est._kf.P.copy()
+    ref.x, ref.P = est.x.copy(), est.P.copy()
     rng = np.random.default_rng(3)
     t = 0.0
     for k in range(1, z.size):
@@ -276,11 +277,9 @@ def test_estimator_state_matches_a_plain_filterpy_filter():
         t += dt
         est.predict(dt)
         ref.predict(F=transition(dt), Q=process_noise(dt, cfg.accel_psd_m2_s3))
-        np.testing.assert_array_equal(est._kf.F, transition(dt))
-        np.testing.assert_array_equal(est._kf.Q, process_noise(dt, cfg.accel_psd_m2_s3))
         r = cfg.measurement_std_m**2 + (ref.x[1, 0] * cfg.timing_jitter_s) ** 2
         assert est.update(float(z[k]), t).accepted
         ref.update(column_z(float(z[k])), R=np.array([[r]]))
-        assert est._kf.R[0, 0] == pytest.approx(r, rel=1e-12)
-        _close(est._kf.x, ref.x)
-        _close(est._kf.P, ref.P)
+        assert est.last_r_m2 == pytest.approx(r, rel=1e-12)
+        _close(est.x, ref.x)
+        _close(est.P, ref.P)

@@ -54,3 +54,27 @@ def test_gateway_run_loads_no_simulator_verification_or_plotting():
     loaded = set(ast.literal_eval(r.stdout.strip().splitlines()[-1]))
     assert "gateway" in loaded  # the check sees the modules the run path loads
     assert not loaded & {"sim", "verification", "matplotlib", "pytest", "hypothesis"}, sorted(loaded)
+
+
+def test_the_crane_installs_only_what_it_runs():
+    """The package's own dependencies are what `gateway run` needs; plots and the tests' references are extras,
+    and no product module imports them at module level (filterpy is the estimator's reference in the tests)."""
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    names = {d.split(">")[0].split("<")[0].split("=")[0].strip() for d in project["dependencies"]}
+    assert names == {"numpy", "python-can", "cantools"}, names
+    assert "matplotlib>=3.8" in project["optional-dependencies"]["plots"]
+    wrong = [f"{p.relative_to(ROOT)} imports {pkg}" for p in sorted((ROOT / "gateway").rglob("*.py"))
+             for pkg, module_level in _imports(p) if pkg in ("matplotlib", "filterpy") and module_level]
+    assert not wrong, wrong
+
+
+def test_plots_without_matplotlib_name_the_extra(monkeypatch):
+    from gateway.errors import InputError, require_plotting
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(InputError, match=r"lp19-gateway\[plots\]") as info:
+        require_plotting("gateway analyze --plot")
+    assert str(info.value).startswith("gateway analyze --plot: plots need matplotlib")
+    assert info.value.exit_code == 2

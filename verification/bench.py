@@ -226,6 +226,9 @@ def summary_table(results: list[SessionResult]) -> str:
 
 def write_plots(results: list[SessionResult], out_dir: Path) -> list[Path]:
     """PNG plots: the CGD paths, and per session cylinder positions, setpoints and the speed cap."""
+    from gateway.errors import require_plotting
+
+    require_plotting("gateway bench (plots; --no-plots skips them)")
     import matplotlib
 
     matplotlib.use("Agg")
