@@ -27,7 +27,8 @@ FAULTS = [pytest.param(c.key, marks=pytest.mark.xfail(reason=KNOWN_UNDETECTED[c.
 
 def test_every_fault_of_issue_5_is_in_the_matrix(rows):
     assert set(rows) == set(CASES)
-    assert len(rows) == 19
+    assert len(rows) == 24                          # issue 5's 19 and the twin's 5 (drift, offset, button, creep,
+                                                    # stuck valve)
 
 
 @pytest.mark.parametrize("key", FAULTS)
@@ -53,7 +54,7 @@ def test_fault_raises_its_dtc(rows, key):
         assert (f.spn, f.fmi) in [tuple(d) for d in row.dm1], (key, row.dm1_names)
 
 
-@pytest.mark.parametrize("key", FAULTS)
+@pytest.mark.parametrize("key", [k for k in FAULTS if CASES[k].recovers])
 def test_recovery_only_by_neutral_and_enable(rows, key):
     row = rows[key]
     assert row.ready_s is not None, f"{key}: {row.recovery}"
@@ -63,6 +64,15 @@ def test_recovery_only_by_neutral_and_enable(rows, key):
     # ... and motion needs a second edge, from READY
     assert row.active_edge_s is not None and row.active_edge_s > row.ready_s
     assert row.moving_s is not None and row.moving_s >= row.active_edge_s
+
+
+@pytest.mark.parametrize("key", [k for k in FAULTS if not CASES[k].recovers])
+def test_a_rod_that_moved_against_the_twin_stays_latched(rows, key):
+    """The creeping cylinder moved, the stuck valve's rod did not: the readings never agree with where the model
+    has the rod again, so every acknowledgement of the operator leaves the gateway in FAULT, no motion."""
+    row = rows[key]
+    assert row.ready_s is None, f"{key}: {row.recovery}"
+    assert row.non_neutral == 0
 
 
 def test_enable_released_is_not_a_fault(rows):

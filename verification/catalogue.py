@@ -49,6 +49,9 @@ class FaultCase:
     how: str = ""
     """For a special: what the harness does (a sim fault's is its spec text)."""
     operator: Mapping[str, float] = field(default_factory=dict)
+    recovers: bool = True
+    """False where the fault must stay latched after its window: the rod moved (or did not) against the twin's
+    position, so the readings never agree with it again (a restart is the way out, not an acknowledgement)."""
 
     def __post_init__(self) -> None:
         unknown = set(self.harnesses) - set(HARNESSES)
@@ -120,6 +123,21 @@ def catalogue(limits: safety.Limits | None = None) -> tuple[FaultCase, ...]:
                   harnesses=frozenset({M, V, S})),
         FaultCase("wrong_length", "wrong frame length (boom, DLC 7)", "wrong_length", "boom", {},
                   (F.WRONG_LENGTH_BOOM,), "first frame (immediate)", harnesses=frozenset({M, V})),
+        FaultCase("sensor_drift", "sensor drift (boom, 20 mm/s)", "drift", "boom", {"rate_m_s": 0.02},
+                  (F.NOT_RESPONDING_BOOM,), "the twin: motion the valves did not command beyond the allowance "
+                  "(data-dependent)", None, 0.15, harnesses=frozenset({M, V})),
+        FaultCase("sensor_offset", "sensor offset (arm, +10 mm)", "offset", "arm", {"offset_m": 0.01},
+                  (F.NOT_RESPONDING_ARM,), "first offset frame: a 10 mm step the valves did not command", 0.0,
+                  harnesses=frozenset({M, V})),
+        FaultCase("enable_button_error", "enable button in error (10)", "button", "joystick",
+                  {"button": 1, "state": 2}, (F.JOYSTICK_ERROR,), "first frame (immediate)",
+                  harnesses=frozenset({M, V})),
+        FaultCase("cylinder_creep", "creeping cylinder (stand, 50 mm/s beside its command)", "creep", "stand",
+                  {"rate_m_s": 0.05}, (F.NOT_RESPONDING_STAND,), "the twin: the rod moves beyond what its valve "
+                  "command says (data-dependent)", None, 0.25, harnesses=frozenset({M, V}), recovers=False),
+        FaultCase("stuck_valve", "valve section stuck closed (arm)", "stuck_valve", "arm", {"spool_permille": 0},
+                  (F.NOT_RESPONDING_ARM,), "the twin: the rod stops while its valve command moves it "
+                  "(data-dependent)", None, 0.25, harnesses=frozenset({M, V}), recovers=False),
         FaultCase("flood", "flood of unknown ids at full bus load", "flood", detect="not a fault: ignored",
                   detect_s=None, harnesses=frozenset({M})),
         FaultCase("enable_released", "enable released mid-motion", "let_go",

@@ -193,6 +193,8 @@ class Case:
     special: str = ""
     """'' (sim fault), flood, let_go, startup, kill, config."""
     operator: dict = field(default_factory=dict)
+    recovers: bool = True
+    """False: the fault must stay latched after its window (see verification.catalogue.FaultCase.recovers)."""
 
 
 def cases() -> list[Case]:
@@ -211,7 +213,7 @@ def cases() -> list[Case]:
             how = c.spec_text(t0, t1)
             sim_faults = (how,)
         out.append(Case(c.key, c.title, how, sim_faults, c.expect, c.detect, c.detect_s, c.detect_max_s,
-                        c.special, dict(c.operator) or special_operator.get(c.special, {})))
+                        c.special, dict(c.operator) or special_operator.get(c.special, {}), c.recovers))
     return out
 
 
@@ -234,7 +236,7 @@ class Recorded:
 
 def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recorded:
     """One lock-step session on the virtual bus (or the config check) for a case."""
-    from sim.faults import parse_fault
+    from sim.faults import MACHINE_KINDS, parse_fault
     from sim.scenarios import build_node
 
     if case.special == "config":
@@ -252,6 +254,7 @@ def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recor
     flood_bits = 0.0
     gateway_alive = True
     affected_before = sum(node.injector_state.affected)
+    machine_fault = any(f.kind in MACHINE_KINDS for f in node.injector.faults)
     try:
         while True:
             t = rig.t
@@ -259,8 +262,9 @@ def run_case(case: Case, machine: Machine | None = None, seed: int = 0) -> Recor
                 break
             sim_in, out = rig.sim()
             used_bits = sum(frame_bits(len(d)) for i, d, _ in sim_in if i != FLOOD_ID)   # the gateway's last step
-            if rec.fault_t_s is None and case.sim_faults and sum(node.injector_state.affected) > affected_before:
-                rec.fault_t_s = t
+            if rec.fault_t_s is None and case.sim_faults and (sum(node.injector_state.affected) > affected_before
+                                                              or (machine_fault and t >= INJECT_AT_S - 1e-9)):
+                rec.fault_t_s = t                             # a frame changed, or the machine itself from now on
             if case.special == "flood" and INJECT_AT_S <= t < INJECT_AT_S + WINDOW_S:
                 # fill what the traffic of the last step left of the bus's capacity with unknown ids
                 flood_bits += BUS_BITRATE * SIM_STEP_S - used_bits - sum(frame_bits(len(f.data)) for f in out)
