@@ -479,15 +479,13 @@ def step(state: SupervisorState, inputs: CycleInputs, limits: Limits = Limits()
             reset_armed = True
     toggle_mode = (new == State.READY and state.state == State.READY and at_rest
                    and js.mode_toggle_pressed and not state.toggle_prev)
-    # a button in error or not available is unknown, never "released": the next "pressed" is no rising edge
-    unknown = js.error or js.not_available
 
     present_f = frozenset(present)
     dtcs = tuple(dm1_dtcs(active, occurrences))
     lamps = dm1_lamps(active, present_f)
     new_state = replace(state, state=new, active=active, occurrences=occurrences, error_counts=counts,
                         pending=pending, seen=frozenset(seen), boot_s=boot_s,
-                        enable_prev=js.enable_pressed or unknown, toggle_prev=js.mode_toggle_pressed or unknown,
+                        enable_prev=js.enable_pressed, toggle_prev=js.mode_toggle_pressed,
                         rest_seen=rest_seen, reset_armed=reset_armed, dm1_prev=(dtcs, lamps))
     decision = Decision(
         state=new,

@@ -599,9 +599,7 @@ def test_supervisor_invariants_hold_for_any_inputs_and_limits(limits, raw):
         if d.state == State.FAULT:
             assert (d.recommendation == Recommendation.FAULT) == bool(d.present_faults)
         prev_dm1, prev_occ = (d.dtcs, d.lamps), dict(d.occurrence_counts)
-        unknown = js.error or js.not_available       # a button in error / n.a. is never "released"
-        prev_enable, prev_toggle = js.enable_pressed or unknown, js.mode_toggle_pressed or unknown
-        prev_state = d.state
+        prev_enable, prev_toggle, prev_state = js.enable_pressed, js.mode_toggle_pressed, d.state
 
 
 @settings(PROPS, max_examples=examples(200))
@@ -776,3 +774,55 @@ def test_step_with_a_non_finite_clock_does_not_raise(bad, booted):
     h.core.step(bad, frames)
     assert h.core.report is not None and h.core.report.state == State.FAULT
 
+
+
+# ---- the enable's 2-bit states through the whole core ---------------------------------------------------------
+
+ENABLE_STATES = st.lists(st.sampled_from([0, 0, 1, 1, 1, 2, 3]), min_size=4, max_size=80)
+
+
+@settings(PROPS, max_examples=examples(150))
+@given(states=ENABLE_STATES, start_fault=st.booleans())
+def test_an_enable_in_error_or_not_available_never_makes_a_rising_edge(states, start_fault):
+    """GatewayCore fed BJM1 frames (stick at neutral) whose enable button takes any 2-bit state, one frame a cycle,
+    with healthy sensors: every entry into READY from FAULT and into ACTIVE is on a frame saying pressed (01)
+    whose last frame before said released (00); a frame saying error (10) or not available (11) is FAULT in that
+    cycle with its DTC. Optionally the run starts in FAULT (a joystick timeout)."""
+    from gateway.codec import GatewayDatabase, SensorStatus
+
+    core = GatewayCore(GatewayConfig(), M)
+    db = GatewayDatabase()
+    rods = (0.3, 0.4, 0.2)
+    k = 0
+
+    def sensors() -> list[tuple[int, bytes, bool]]:
+        return [(f.arbitration_id, f.data, True)
+                for f in (db.encode_sensor(i, r, SensorStatus(0), k % 16) for i, r in enumerate(rods))]
+
+    def cycle(joystick_state: int | None) -> None:
+        nonlocal k
+        frames = sensors()
+        if joystick_state is not None:
+            f = db.encode_joystick(0.0, 0.0, buttons={1: joystick_state})
+            frames.append((f.arbitration_id, f.data, True))
+        core.step(k * 0.01, frames)
+        k += 1
+
+    for _ in range(5):
+        cycle(0)
+    assert core.report.state == State.READY
+    if start_fault:
+        for _ in range(10):
+            cycle(None)
+        assert core.report.state == State.FAULT
+    prev_state, prev_enable = core.report.state, 0
+    for s in states:
+        cycle(s)
+        state = core.report.state
+        if s in (2, 3):
+            assert state == State.FAULT
+            assert (Fault.JOYSTICK_ERROR if s == 2 else Fault.JOYSTICK_NOT_AVAILABLE) in core.report.active_faults
+        if (prev_state == State.FAULT and state == State.READY) or (prev_state == State.READY
+                                                                     and state == State.ACTIVE):
+            assert s == 1 and prev_enable == 0, (prev_state, state, prev_enable, s)
+        prev_state, prev_enable = state, s
