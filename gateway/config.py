@@ -250,15 +250,11 @@ def bounds_markdown() -> str:
     return bounds.table_markdown({name: (obj, table) for name, obj, table in BOUNDED(d)})
 
 
-BOUNDS_BEGIN = "<!-- BEGIN bounds_markdown() -->\n"
-BOUNDS_END = "<!-- END bounds_markdown() -->"
-
-
 def refresh_bounds_doc(doc: str) -> str:
-    """Return doc with the text between the bounds markers replaced by the current table."""
-    head, rest = doc.split(BOUNDS_BEGIN, 1)
-    _, tail = rest.split(BOUNDS_END, 1)
-    return head + BOUNDS_BEGIN + bounds_markdown() + BOUNDS_END + tail
+    """Return doc with its bounds_markdown() section holding the current table."""
+    from .docsection import replace_section
+
+    return replace_section(doc, "bounds_markdown()", bounds_markdown())
 
 
 def load_config(path: str | Path | None = None) -> GatewayConfig:

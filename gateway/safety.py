@@ -579,12 +579,8 @@ def fault_table_markdown(limits: Limits = Limits(), est: EstimatorConfig = Estim
     return "\n".join(lines) + "\n"
 
 
-DOC_BEGIN = "<!-- BEGIN fault_table_markdown() -->\n"
-DOC_END = "<!-- END fault_table_markdown() -->"
-
-
 def refresh_fault_doc(doc: str) -> str:
-    """Return doc with the text between the markers replaced by the current table."""
-    head, rest = doc.split(DOC_BEGIN, 1)
-    _, tail = rest.split(DOC_END, 1)
-    return head + DOC_BEGIN + fault_table_markdown() + DOC_END + tail
+    """Return doc with its fault_table_markdown() section holding the current table."""
+    from gateway.docsection import replace_section
+
+    return replace_section(doc, "fault_table_markdown()", fault_table_markdown())

@@ -36,6 +36,12 @@ def _first_fault(rig: Rig, seconds: float, command: JoystickCommand) -> float | 
     return None
 
 
+def _inject(rig: Rig, machine, text: str) -> None:
+    """From now on the sim's injector applies this one fault (sim.faults spec, rig times)."""
+    rig.node.injector = rig.node.injector.__class__(rig.db, machine, (parse_fault(text),))
+    rig.node.injector_state = rig.node.injector.start()
+
+
 def _active_at(machine, reach_m: float, faults: tuple = ()) -> Rig:
     rig = Rig(machine, start_reach_m=reach_m, faults=faults)
     rig.to_ready()
@@ -70,9 +76,7 @@ def test_uncommanded_motion_of_a_reading_is_caught(machine, rate_mm_s):
     compared measured motion with a zero command, and the gateway's CGD ended 0.5 m below the true one."""
     rig = _active_at(machine, 6.0)
     t0 = rig.t + 0.5
-    rig.node.injector = rig.node.injector.__class__(rig.db, machine, (
-        parse_fault(f"drift:boom:{t0}:60:rate_m_s={rate_mm_s / 1e3},cap_m=0.15"),))
-    rig.node.injector_state = rig.node.injector.start()
+    _inject(rig, machine, f"drift:boom:{t0}:60:rate_m_s={rate_mm_s / 1e3},cap_m=0.15")
     t_fault = _first_fault(rig, 10.0, ENABLED)
     assert t_fault is not None, f"a {rate_mm_s} mm/s drift was never detected"
     assert Fault.NOT_RESPONDING_BOOM in rig.last.report.active_faults
@@ -86,8 +90,7 @@ def test_a_creeping_cylinder_is_caught(machine):
     """A leaking cylinder or load-holding valve: the rod really moves, 5 mm/s, with every valve closed."""
     rig = _active_at(machine, 6.0)
     t0 = rig.t + 0.5
-    rig.node.injector = rig.node.injector.__class__(rig.db, machine, (parse_fault(f"creep:arm:{t0}:60:rate_m_s=-0.005"),))
-    rig.node.injector_state = rig.node.injector.start()
+    _inject(rig, machine, f"creep:arm:{t0}:60:rate_m_s=-0.005")
     t_fault = _first_fault(rig, 5.0, ENABLED)
     assert t_fault is not None and Fault.NOT_RESPONDING_ARM in rig.last.report.active_faults
     assert t_fault - t0 < 0.6
@@ -98,8 +101,7 @@ def test_a_stuck_valve_is_caught(machine):
     rig = _active_at(machine, 5.0)
     rig.run(1.0, JoystickCommand(0.0, 1.0, {ENABLE: 1}))
     t0 = rig.t
-    rig.node.injector = rig.node.injector.__class__(rig.db, machine, (parse_fault(f"stuck_valve:arm:{t0}:60"),))
-    rig.node.injector_state = rig.node.injector.start()
+    _inject(rig, machine, f"stuck_valve:arm:{t0}:60")
     t_fault = _first_fault(rig, 2.0, JoystickCommand(0.0, 1.0, {ENABLE: 1}))
     assert t_fault is not None and Fault.NOT_RESPONDING_ARM in rig.last.report.active_faults
     assert t_fault - t0 < 0.3
@@ -120,8 +122,7 @@ def test_recovery_does_not_rebase_on_a_sensor_that_stays_offset(machine):
     rig = _active_at(machine, 7.0)
     rig.run(0.5, SLOW)
     t0 = rig.t
-    rig.node.injector = rig.node.injector.__class__(rig.db, machine, (parse_fault(f"offset:arm:{t0}:600:offset_m=0.1"),))
-    rig.node.injector_state = rig.node.injector.start()
+    _inject(rig, machine, f"offset:arm:{t0}:600:offset_m=0.1")
     assert _first_fault(rig, 0.5, SLOW) is not None
     for _ in range(3):
         _acknowledge(rig)
@@ -138,8 +139,7 @@ def test_a_frozen_sensor_keeps_its_fault_when_motion_stops(machine):
     rig = _active_at(machine, 7.1)
     rig.run(0.5, SLOW)
     t0 = rig.t
-    rig.node.injector = rig.node.injector.__class__(rig.db, machine, (parse_fault(f"freeze:arm:{t0}:600"),))
-    rig.node.injector_state = rig.node.injector.start()
+    _inject(rig, machine, f"freeze:arm:{t0}:600")
     assert _first_fault(rig, 1.0, SLOW) is not None
     _acknowledge(rig)
     assert rig.state == State.FAULT
@@ -155,8 +155,7 @@ def test_a_transient_sensor_fault_recovers_once_the_readings_agree(machine):
     rig = _active_at(machine, 6.0)
     rig.run(0.5, JoystickCommand(0.0, 1.0, {ENABLE: 1}))
     t0 = rig.t
-    rig.node.injector = rig.node.injector.__class__(rig.db, machine, (parse_fault(f"freeze:arm:{t0}:{t0 + 0.3}"),))
-    rig.node.injector_state = rig.node.injector.start()
+    _inject(rig, machine, f"freeze:arm:{t0}:{t0 + 0.3}")
     assert _first_fault(rig, 0.3, JoystickCommand(0.0, 1.0, {ENABLE: 1})) is not None
     rig.run(0.3 + pl.TwinConfig().agree_s, NEUTRAL)
     _acknowledge(rig)

@@ -48,7 +48,10 @@ def test_supervisor_class_uses_its_own_limits():
 
 
 def test_refresh_fault_doc_rewrites_only_the_first_marked_table():
-    from gateway.safety import DOC_BEGIN, DOC_END, fault_table_markdown, refresh_fault_doc
+    from gateway.docsection import markers
+    from gateway.safety import fault_table_markdown, refresh_fault_doc
+
+    DOC_BEGIN, DOC_END = markers("fault_table_markdown()")
     doc = "A\n" + DOC_BEGIN + "old\n" + DOC_END + "\nB\n" + DOC_BEGIN + "keep\n" + DOC_END + "\nC\n"
     assert refresh_fault_doc(doc) == ("A\n" + DOC_BEGIN + fault_table_markdown() + DOC_END + "\nB\n" + DOC_BEGIN
                                       + "keep\n" + DOC_END + "\nC\n")

@@ -34,6 +34,7 @@ from pathlib import Path
 from gateway import safety
 from gateway.config import GatewayConfig
 from gateway.core import GatewayCore
+from gateway.docsection import replace_section
 from gateway.kinematics import load_machine
 from gateway.kinematics.geometry import Machine
 from sim.faults import parse_fault
@@ -332,10 +333,6 @@ def markdown(outcomes: list[Outcome], cases: int, seed: int, wall_s: float) -> s
     return "\n".join(out)
 
 
-DOC_BEGIN = "<!-- BEGIN campaign -->\n"
-DOC_END = "<!-- END campaign -->"
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m verification.campaign", description=__doc__.split("\n")[0])
     p.add_argument("--cases", type=int, default=10_000)
@@ -349,10 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     text = markdown(outcomes, args.cases, args.seed, time.monotonic() - t0)
     print(text)
     if not args.no_doc:
-        doc = DOC_PATH.read_text(encoding="utf-8")
-        head, rest = doc.split(DOC_BEGIN, 1)
-        _, tail = rest.split(DOC_END, 1)
-        DOC_PATH.write_text(head + DOC_BEGIN + text + DOC_END + tail, encoding="utf-8")
+        DOC_PATH.write_text(replace_section(DOC_PATH.read_text(encoding="utf-8"), "campaign", text), encoding="utf-8")
         print(f"wrote {DOC_PATH}", file=sys.stderr)
     return 0
 
