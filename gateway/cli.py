@@ -238,18 +238,26 @@ def run_run(args: argparse.Namespace) -> int:
         last["t"] = r.now_s
         pose = f"x={r.pose.x_m:.3f} y={r.pose.y_m:.3f} m" if r.pose else "no pose"
         faults = ",".join(sorted(f.name for f in r.active_faults)) or "-"
-        print(f"gateway: {r.state.name:12s} {r.mode.name:11s} {pose} cap={r.speed_cap:.2f} faults={faults} "
-              f"rejected={sum(c.counters.values())}", file=sys.stderr, flush=True)
+        try:
+            print(f"gateway: {r.state.name:12s} {r.mode.name:11s} {pose} cap={r.speed_cap:.2f} faults={faults} "
+                  f"rejected={sum(c.counters.values())}", file=sys.stderr, flush=True)
+        except (OSError, ValueError):
+            args.quiet = True                   # a status line that cannot be written is dropped, never the loop
 
+    stats = runtime.LoopStats()
     try:
         stats = runtime.run_realtime(core, bus, log=log, duration_s=args.duration, should_stop=lambda: stop["now"],
                                      on_cycle=_status)
+    finally:
+        # however the loop ended (stop, signal, an exception), the valves get neutral with the fail-safe bit
         stop_frames = core.neutral_frames()
-        runtime.send_frames(bus, stop_frames, stats)
+        try:
+            runtime.send_frames(bus, stop_frames, stats)    # counts bus errors itself
+        except (OSError, ValueError):
+            pass
         if log is not None:
             for f in stop_frames:
-                log.write(time.monotonic(), f.arbitration_id, f.data, True, False)
-    finally:
+                log.write(time.time(), f.arbitration_id, f.data, True, False)
         bus.shutdown()
         if log is not None:
             log.close()

@@ -145,6 +145,9 @@ class GatewayCore:
         self._reject_logged_s: dict[RejectReason, float] = {}
         self.frames_received = 0
         self.clock_steps_back = 0
+        self.advisories: set[safety.Fault] = set()
+        """Conditions the shell reports that the DM1 must carry without stopping the machine (the frame log
+        failing: runtime sets Fault.LOG_FAILED)."""
         """Cycles whose time lay before the previous cycle's (each one a CLOCK fault)."""
         self._watched_buttons = (cfg.buttons.enable, cfg.buttons.mode_toggle)
         # Whether any joystick frame of this cycle, not only the latest, reported error (1022) / n.a. (1023).
@@ -236,7 +239,7 @@ class GatewayCore:
                                               agrees_with_twin=verdict.agrees))
         return safety.CycleInputs(now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
                                   command_finite=command_finite, compute_ok=compute_ok, clock_ok=clock_ok,
-                                  config_ok=self.config_problem is None)
+                                  config_ok=self.config_problem is None, advisories=frozenset(self.advisories))
 
     def _check_twin(self, now_s: float, dt_s: float) -> None:
         """The twin as a second channel (gateway.plausibility): each rod's reading against what the spools held

@@ -12,6 +12,7 @@ interface, and with LP19_GATEWAY_BCM=0, every frame is sent by the loop as befor
 from __future__ import annotations
 
 import gc
+import logging
 import math
 import os
 import socket
@@ -26,7 +27,9 @@ from .config import BusConfig
 from .core import GatewayCore
 from .errors import InputError
 from .j1939 import Frame
+from .safety import Fault
 
+LOG = logging.getLogger("gateway")
 LOG_SUFFIXES = (".log", ".blf", ".asc", ".csv")
 MAX_FRAMES_PER_CYCLE = 500
 """A cycle reads at most this many frames (250 kbit/s carries ~20 per 10 ms); a flood beyond what any CAN bus
@@ -60,30 +63,99 @@ def open_bus(bus: BusConfig, *, receive_own_messages: bool = False) -> can.BusAB
         raise InputError("bus", None, f"cannot open CAN bus {where}: {exc}") from None
 
 
-class FrameLog:
-    """Every frame in and out, in a python-can log format chosen by the file suffix (replayable by can.player)."""
+LOG_MAX_BYTES = 50 * 2**20
+"""A log file is rotated (renamed NAME.1, .2, ...) once it holds this much: ~30 min of a busy bus (~30 KB/s)."""
+LOG_KEEP = 48
+"""Rotated files kept (the oldest is deleted): with LOG_MAX_BYTES, 2.4 GB, about a day of frames."""
+LOG_FLUSH_S = 1.0
+"""At most this much of the log is lost when the process is killed (watchdog, power)."""
 
-    def __init__(self, path: str | Path, channel: str = "can0") -> None:
-        path = Path(path)
-        if path.suffix not in LOG_SUFFIXES:
-            raise InputError(str(path), None, f"log format must be one of {', '.join(LOG_SUFFIXES)}")
-        try:
-            self._writer = can.Logger(str(path))
-        except OSError as exc:
-            raise InputError(str(path), None, f"cannot write the log: {exc}") from None
+
+class FrameLog:
+    """Every frame in and out, in a python-can log format chosen by the file suffix (replayable by can.player).
+
+    Evidence, never a hazard: an existing file is rotated away at start (a restart keeps the crash's log), the file
+    is flushed every LOG_FLUSH_S and rotated by size, and any failure while running (a full disk, an I/O error, a
+    removed medium) stops the logging with one error line and sets ``failed``; the loop goes on (the runner
+    reports it as the advisory LOG_FAILED DTC). Received frames carry the interface's receive timestamp.
+    """
+
+    def __init__(self, path: str | Path, channel: str = "can0", *, max_bytes: int = LOG_MAX_BYTES,
+                 keep: int = LOG_KEEP, flush_s: float = LOG_FLUSH_S, keep_previous: bool = True) -> None:
+        self.path = Path(path)
+        if self.path.suffix not in LOG_SUFFIXES:
+            raise InputError(str(self.path), None, f"log format must be one of {', '.join(LOG_SUFFIXES)}")
         self.channel = channel
+        self.max_bytes, self.keep, self.flush_s = max_bytes, keep, flush_s
         self.count = 0
+        self.rotations = 0
+        self.failed: str | None = None
+        """Why the logging stopped (None while it runs)."""
+        try:
+            if keep_previous:
+                self._rotate_existing()
+            self._writer: can.Listener | None = can.Logger(str(self.path))
+        except OSError as exc:
+            raise InputError(str(self.path), None, f"cannot write the log: {exc}") from None
+        self._last_flush = time.monotonic()
 
     def write(self, timestamp_s: float, arbitration_id: int, data: bytes, is_extended: bool, is_rx: bool) -> None:
-        """Record one frame with its time."""
-        self._writer.on_message_received(can.Message(
-            timestamp=timestamp_s, arbitration_id=arbitration_id, data=data, is_extended_id=is_extended,
-            is_rx=is_rx, channel=self.channel))
-        self.count += 1
+        """Record one frame with its time; a failure stops the logging (see the class docstring), never raises."""
+        if self._writer is None:
+            return
+        try:
+            self._writer.on_message_received(can.Message(
+                timestamp=timestamp_s, arbitration_id=arbitration_id, data=data, is_extended_id=is_extended,
+                is_rx=is_rx, channel=self.channel))
+            self.count += 1
+            now = time.monotonic()
+            if now - self._last_flush >= self.flush_s:
+                self._last_flush = now
+                self._flush()
+                if self.path.stat().st_size >= self.max_bytes:
+                    self._writer.stop()
+                    self._rotate_existing()
+                    self._writer = can.Logger(str(self.path))
+                    self.rotations += 1
+        except (OSError, ValueError) as exc:
+            self._fail(exc)
+
+    def _flush(self) -> None:
+        file = getattr(self._writer, "file", None)
+        if file is not None:
+            file.flush()
+
+    def _rotate_existing(self) -> None:
+        """NAME -> NAME.1 -> NAME.2 ...; the oldest beyond keep is deleted. A missing or empty file stays."""
+        if not self.path.exists() or self.path.stat().st_size == 0:
+            return
+        oldest = self.path.with_name(f"{self.path.name}.{self.keep}")
+        if oldest.exists():
+            oldest.unlink()
+        for k in range(self.keep - 1, 0, -1):
+            older = self.path.with_name(f"{self.path.name}.{k}")
+            if older.exists():
+                older.rename(self.path.with_name(f"{self.path.name}.{k + 1}"))
+        self.path.rename(self.path.with_name(f"{self.path.name}.1"))
+
+    def _fail(self, exc: Exception) -> None:
+        self.failed = f"{self.path}: {exc}"
+        LOG.error("frame log stopped, control goes on: %s", self.failed)
+        writer, self._writer = self._writer, None
+        try:
+            if writer is not None:
+                writer.stop()
+        except (OSError, ValueError):
+            pass
 
     def close(self) -> None:
-        """Flush and close the file."""
-        self._writer.stop()
+        """Flush and close the file (a failure here is logged, not raised)."""
+        if self._writer is not None:
+            try:
+                self._writer.stop()
+            except (OSError, ValueError) as exc:
+                self._fail(exc)
+            self._writer = None
 
 
 class SystemdNotifier:
@@ -338,17 +410,20 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
                     stats.bcm_frames += 1
                     stats.frames_out += 1
                     if log is not None:
-                        log.write(now, msg.arbitration_id, bytes(msg.data), True, False)
+                        log.write(msg.timestamp, msg.arbitration_id, bytes(msg.data), True, False)
                     continue
                 received.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
                 if log is not None:
-                    log.write(now, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, True)
+                    log.write(msg.timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, True)
             stats.frames_in += len(received)
             out = core.step(now, received)
             sent = send_cycle(bus, out, stats, now, periodic)
             if log is not None:
+                wall = time.time()
                 for f in sent:
-                    log.write(now, f.arbitration_id, f.data, True, False)
+                    log.write(wall, f.arbitration_id, f.data, True, False)
+                if log.failed is not None and Fault.LOG_FAILED not in core.advisories:
+                    core.advisories.add(Fault.LOG_FAILED)
             stats.cycles += 1
             if stats.cycles % 20 == 0:
                 systemd.notify("WATCHDOG=1")

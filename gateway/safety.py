@@ -62,6 +62,7 @@ class FaultKind(Enum):
     COMPUTE = "compute"
     CONFIG = "config"
     CLOCK = "clock"
+    LOG = "log"
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,8 @@ MACHINE_FAULTS: tuple[tuple[str, int, int, FaultKind, str], ...] = (
     ("COMPUTE", 520301, 14, FaultKind.COMPUTE, "Coordinator exception or kinematic singularity"),
     ("CONFIG", 520302, 13, FaultKind.CONFIG, "Invalid configuration or limits"),
     ("CLOCK", 520303, 2, FaultKind.CLOCK, "Gateway clock went backwards"),
+    ("LOG_FAILED", 520304, 14, FaultKind.LOG, "Frame log could not be written: logging stopped, control goes on "
+                                              "(advisory: amber lamp, no stop)"),
 )
 """Faults of the gateway itself (no source): name, SPN, FMI, class, text."""
 
@@ -276,6 +279,8 @@ class CycleInputs:
     config_ok: bool = True
     clock_ok: bool = True
     """False in the cycle whose time lies before the previous cycle's (a clock that went backwards)."""
+    advisories: frozenset[Fault] = frozenset()
+    """Conditions the DM1 reports (amber lamp) that do not stop the machine: the frame log failing."""
 
     def __post_init__(self) -> None:
         if len(self.sensors) != len(CYLINDERS):
@@ -307,6 +312,7 @@ class SupervisorState:
     rest_seen: bool = False
     reset_armed: bool = False
     dm1_prev: tuple[tuple[tuple[int, int, int], ...], Lamps] = ((), Lamps())
+    advisories: frozenset[Fault] = frozenset()
 
 
 @dataclass(frozen=True)
@@ -481,12 +487,16 @@ def step(state: SupervisorState, inputs: CycleInputs, limits: Limits = Limits()
                    and js.mode_toggle_pressed and not state.toggle_prev)
 
     present_f = frozenset(present)
-    dtcs = tuple(dm1_dtcs(active, occurrences))
-    lamps = dm1_lamps(active, present_f)
+    for f in inputs.advisories - state.advisories:
+        occurrences[f] = min(limits.occurrence_count_max, occurrences.get(f, 0) + 1)
+    reported = active | inputs.advisories
+    dtcs = tuple(dm1_dtcs(reported, occurrences))
+    lamps = dm1_lamps(reported, present_f)
     new_state = replace(state, state=new, active=active, occurrences=occurrences, error_counts=counts,
                         pending=pending, seen=frozenset(seen), boot_s=boot_s,
                         enable_prev=js.enable_pressed, toggle_prev=js.mode_toggle_pressed,
-                        rest_seen=rest_seen, reset_armed=reset_armed, dm1_prev=(dtcs, lamps))
+                        rest_seen=rest_seen, reset_armed=reset_armed, dm1_prev=(dtcs, lamps),
+                        advisories=inputs.advisories)
     decision = Decision(
         state=new,
         motion_allowed=new == State.ACTIVE,
@@ -566,6 +576,7 @@ _RECOVERY = {
     FaultKind.COMPUTE: "coordinator computes without error",
     FaultKind.CONFIG: "valid configuration loaded",
     FaultKind.CLOCK: "the next cycle (the new time base is used; stale data stays stale until new frames)",
+    FaultKind.LOG: "advisory only, never FAULT: until the gateway is restarted with a writable log",
 }
 
 

@@ -204,3 +204,55 @@ def test_bench_out_is_a_file_exit_2(capsys, tmp_path):
 def test_bench_unknown_session_is_a_usage_error(capsys, tmp_path):
     code, _, err = main(capsys, "bench", "--session", "no-such", "--out", str(tmp_path))
     assert code == 2 and "no-such" in err
+
+
+def test_a_frame_log_on_a_full_disk_stops_the_logging_not_the_loop(tmp_path, channel, listener):
+    """The log on /dev/full (every write fails with ENOSPC): the loop keeps its period, valve setpoints keep flowing,
+    the logging stops with one error, and the DM1 carries the advisory LOG_FAILED without a FAULT (issue 14)."""
+    import can
+
+    from gateway import runtime
+    from gateway.codec import GatewayDatabase
+    from gateway.config import GatewayConfig
+    from gateway.core import GatewayCore
+    from gateway.j1939 import read_dm1s
+    from gateway.kinematics import load_machine
+    from gateway.safety import Fault, State
+
+    full = tmp_path / "frames.log"
+    full.symlink_to("/dev/full")
+    log = runtime.FrameLog(full, channel=channel, flush_s=0.0)
+    core = GatewayCore(GatewayConfig(), load_machine())
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    try:
+        stats = runtime.run_realtime(core, bus, log=log, duration_s=1.2, bcm=False)
+    finally:
+        bus.shutdown()
+        log.close()
+    assert log.failed is not None and "No space left" in log.failed
+    assert stats.cycles >= 60                    # the loop ran its 1.2 s (a log error used to end it at once)
+    db = GatewayDatabase()
+    seen = []
+    while (m := listener.recv(timeout=0.0)) is not None:
+        seen.append((m.timestamp, m.arbitration_id, bytes(m.data)))
+    valves = [s for s in seen if s[1] == db.ids["ValveBoomSetpoint"]]
+    assert len(valves) >= 60
+    from gateway.j1939 import Frame
+    dm1 = read_dm1s([(t, Frame(i, d)) for t, i, d in seen], 0x2A)
+    assert any((Fault.LOG_FAILED.spn, Fault.LOG_FAILED.fmi) in d.codes for d in dm1), dm1
+    assert core.report.state != State.FAULT      # nothing stops for a log (no sensors here: INIT)
+
+
+def test_a_restart_keeps_the_previous_log_and_rotation_keeps_a_bounded_set(tmp_path):
+    from gateway import runtime
+
+    path = tmp_path / "frames.log"
+    path.write_text("the crash's evidence\n")
+    log = runtime.FrameLog(path, max_bytes=2000, keep=3, flush_s=0.0)
+    for k in range(400):
+        log.write(1.0 + k * 0.01, 0x18FF1030, bytes(8), True, True)
+    log.close()
+    rotated = sorted(p.name for p in tmp_path.iterdir())
+    assert rotated == ["frames.log", "frames.log.1", "frames.log.2", "frames.log.3"], rotated
+    assert log.rotations >= 3 and log.failed is None
+    assert all((tmp_path / n).stat().st_size <= 2000 + 200 for n in rotated)

@@ -88,7 +88,7 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
     core = GatewayCore(config, machine)
     node = build_node(scenario, machine=machine, seed=seed, trace_period_s=0.01)
     rig = Lockstep(core, node, sim_step_s=SIM_STEP_S, name="lp19-bench")
-    log = FrameLog(log_path, channel="vcan0") if log_path is not None else None
+    log = FrameLog(log_path, channel="vcan0", keep_previous=False) if log_path is not None else None
     rec: dict[str, list] = {k: [] for k in ("t", "state", "spool", "cap", "reach_cap", "flags", "x", "y")}
     gw_rx = gw_tx = 0
     seen_faults: set[str] = set()
