@@ -20,6 +20,13 @@ class InputError(Exception):
         super().__init__(f"{where}: {problem}")
 
 
+class BusUnavailable(InputError):
+    """The CAN bus could not be opened (the interface not up yet, a transient error): exit 75 (EX_TEMPFAIL),
+    which the systemd unit restarts, unlike a bad input (2)."""
+
+    exit_code = 75
+
+
 class ConfigError(InputError):
     """A machine or gateway configuration file (TOML) that cannot be used."""
 

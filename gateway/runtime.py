@@ -25,7 +25,7 @@ import can
 
 from .config import BusConfig
 from .core import GatewayCore
-from .errors import InputError
+from .errors import BusUnavailable, InputError
 from .j1939 import Frame
 from .safety import Fault
 
@@ -56,11 +56,13 @@ def open_bus(bus: BusConfig, *, receive_own_messages: bool = False) -> can.BusAB
         kwargs["channel"] = bus.channel
     if bus.bitrate is not None:
         kwargs["bitrate"] = bus.bitrate
+    where = f"interface={bus.interface or '(python-can config)'} channel={bus.channel or '(python-can config)'}"
     try:
         return can.Bus(receive_own_messages=receive_own_messages, **kwargs)  # type: ignore[arg-type]
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        where = f"interface={bus.interface or '(python-can config)'} channel={bus.channel or '(python-can config)'}"
+    except (ValueError, ImportError, NotImplementedError) as exc:       # an interface python-can does not have
         raise InputError("bus", None, f"cannot open CAN bus {where}: {exc}") from None
+    except (can.CanError, OSError) as exc:                              # the channel not there or not up (yet)
+        raise BusUnavailable("bus", None, f"cannot open CAN bus {where}: {exc}") from None
 
 
 LOG_MAX_BYTES = 50 * 2**20

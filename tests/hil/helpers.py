@@ -45,7 +45,7 @@ CYCLE_S = 0.010
 
 # --------------------------------------------------------------------------- processes
 GATEWAY_RT_PRIORITY = 40
-"""SCHED_FIFO priority of the gateway, as deploy/lp19-gateway.service gives it (CPUSchedulingPriority=40)."""
+"""SCHED_FIFO priority of the gateway, as deploy/lp19-gateway@.service gives it (CPUSchedulingPriority=40)."""
 SIM_RT_PRIORITY = 30
 """The simulated machine stands for ECUs with CPUs of their own: real-time too, below the gateway."""
 SIM_STEP_MS = 2.0

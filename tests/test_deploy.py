@@ -1,0 +1,60 @@
+"""What a machine installs: the systemd unit verifies clean and is hardened, exit codes tell a bad input from a
+bus that is not up yet (issue 14). Skipped only where systemd-analyze is absent."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+UNIT = ROOT / "deploy" / "lp19-gateway@.service"
+EXPOSURE_MAX = 3.5
+needs_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+
+
+def _instance(tmp_path: Path) -> Path:
+    """The template as instance @can0, its ExecStart pointed at an executable that exists here (verify checks it)."""
+    text = UNIT.read_text(encoding="utf-8").replace("/opt/lp19-gateway/.venv/bin/gateway", "/bin/true")
+    path = tmp_path / "lp19-gateway@can0.service"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@needs_analyze
+def test_the_unit_verifies_clean(tmp_path):
+    r = subprocess.run(["systemd-analyze", "verify", str(_instance(tmp_path))], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and not r.stderr.strip(), r.stderr
+
+
+@needs_analyze
+def test_the_unit_is_hardened(tmp_path):
+    r = subprocess.run(["systemd-analyze", "security", "--offline=true", str(_instance(tmp_path))],
+                       capture_output=True, text=True, timeout=60)
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", r.stdout + r.stderr)
+    assert m, r.stdout[-2000:]
+    exposure = float(m.group(1))
+    print(f"systemd-analyze security: exposure {exposure}")
+    assert exposure <= EXPOSURE_MAX
+
+
+def test_the_unit_takes_its_channel_from_the_instance_and_keeps_bad_config_down():
+    text = UNIT.read_text(encoding="utf-8")
+    assert "BindsTo=sys-subsystem-net-devices-%i.device" in text and "--channel %i" in text
+    assert "RestartPreventExitStatus=2" in text and "DynamicUser=yes" in text
+    service = text.split("[Service]", 1)[1].split("[Install]", 1)[0]
+    assert "StartLimitIntervalSec" not in service and "Nice=" not in service
+
+
+def test_a_channel_that_is_not_there_exits_75_a_bad_interface_2(capsys):
+    from gateway import cli
+
+    code = cli.main(["run", "--interface", "socketcan", "--channel", "nosuchcan9", "--duration", "0.1", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 75 and "nosuchcan9" in err, err
+    code = cli.main(["run", "--interface", "no-such-interface", "--channel", "x", "--duration", "0.1", "--quiet"])
+    assert code == 2
