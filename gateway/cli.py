@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -194,7 +196,57 @@ def add_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="FILE", help="record every frame in and out (.log candump text, .blf, .asc)")
     p.add_argument("--duration", type=_positive, metavar="S", help="stop after this many seconds")
     p.add_argument("--quiet", action="store_true", help="no status line on stderr")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info",
+                   help="journal verbosity (default info: state changes and each fault's setting and clearing)")
     return p
+
+
+JOURNAL_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
+"""syslog priorities journald reads from a "<N>" line prefix (sd-daemon(3))."""
+
+
+class _JournalFormatter(logging.Formatter):
+    """Under systemd (JOURNAL_STREAM set): "<N>" priority prefixes, no timestamp (journald has its own)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"<{JOURNAL_PRIORITY.get(record.levelno, 6)}>{record.name}: {record.getMessage()}"
+
+
+def setup_logging(level: str) -> None:
+    """The gateway's log on stderr: journald priorities under systemd, timestamped lines elsewhere."""
+    handler = logging.StreamHandler(sys.stderr)
+    if os.environ.get("JOURNAL_STREAM"):
+        handler.setFormatter(_JournalFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(getattr(logging, level.upper()))
+
+
+def version_text(machine_file: str | None = None) -> str:
+    """The package version, the packaged DBC's and the machine file's sha256 (what a service report needs)."""
+    import hashlib
+    from importlib import metadata
+
+    from dbc import DBC_PATH
+
+    from importlib import resources
+
+    from .kinematics import geometry
+
+    try:
+        version = metadata.version("lp19-gateway")
+    except metadata.PackageNotFoundError:
+        version = "unknown (not installed)"
+    if machine_file is None:
+        name = f"<package>/{geometry.DEFAULT_MACHINE_FILE}"
+        data = resources.files(geometry.__package__).joinpath(geometry.DEFAULT_MACHINE_FILE).read_bytes()
+    else:
+        name, data = machine_file, Path(machine_file).read_bytes()
+    dbc = hashlib.sha256(Path(DBC_PATH).read_bytes()).hexdigest()[:16]
+    return (f"lp19-gateway {version}\nDBC {Path(DBC_PATH).name} sha256 {dbc}\n"
+            f"machine file {name} sha256 {hashlib.sha256(data).hexdigest()[:16]}")
 
 
 def run_run(args: argparse.Namespace) -> int:
@@ -206,9 +258,7 @@ def run_run(args: argparse.Namespace) -> int:
     from .config import config_problem, load_config
     from .core import GatewayCore
 
-    import logging
-
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(args.log_level)
     cfg = load_config(args.config)
     bus_cfg = dataclasses.replace(
         cfg.bus, **{k: v for k, v in (("interface", args.interface), ("channel", args.channel),
@@ -319,6 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _build() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
     """The parser and its subparsers by name (so a subcommand reports its own unknown options)."""
     parser = argparse.ArgumentParser(prog="gateway", description="LP-19 operator-assist CAN gateway tools.")
+    parser.add_argument("--version", action="store_true", help="package version, DBC and machine file hashes")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     return parser, {name: add(sub) for name, (add, _) in COMMANDS.items()}
 
@@ -326,6 +377,11 @@ def _build() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse, dispatch, and report input errors as `gateway <cmd>: error: ...` with exit 2."""
     parser, subparsers = _build()
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["--version"]:
+        print(version_text())
+        return 0
     args, extra = parser.parse_known_args(argv)
     if extra:
         subparsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")

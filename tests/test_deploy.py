@@ -58,3 +58,28 @@ def test_a_channel_that_is_not_there_exits_75_a_bad_interface_2(capsys):
     assert code == 75 and "nosuchcan9" in err, err
     code = cli.main(["run", "--interface", "no-such-interface", "--channel", "x", "--duration", "0.1", "--quiet"])
     assert code == 2
+
+
+def test_version_names_the_package_the_dbc_and_the_machine_file(capsys):
+    import hashlib
+
+    from dbc import DBC_PATH
+    from gateway import cli
+
+    assert cli.main(["--version"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("lp19-gateway ")
+    assert out[1].endswith(hashlib.sha256(Path(DBC_PATH).read_bytes()).hexdigest()[:16])
+    assert out[2].startswith("machine file <package>/lp19.toml sha256 ")
+
+
+def test_under_systemd_the_log_carries_journald_priorities_and_no_timestamp():
+    import os
+    import sys
+
+    env = dict(os.environ, JOURNAL_STREAM="8:12345")
+    code = ("import logging\nfrom gateway.cli import setup_logging\nsetup_logging('info')\n"
+            "log = logging.getLogger('gateway')\nlog.info('state READY')\nlog.warning('faults: X')\n"
+            "log.debug('hidden')\nlog.error('bad')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60, cwd=ROOT)
+    assert r.stderr.splitlines() == ["<6>gateway: state READY", "<4>gateway: faults: X", "<3>gateway: bad"]
