@@ -353,10 +353,68 @@ def run_bench_command(args: argparse.Namespace) -> int:
                      plots=not args.no_plots, as_json=args.json, seed=args.seed, machine_file=args.geometry)
 
 
+def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway replay`: a recorded log through a fresh core, compared frame by frame."""
+    p = subparsers.add_parser(
+        "replay", help="replay a recorded frame log through the gateway and compare what it sends",
+        description="Feed a recorded log (gateway run --log, gateway bench; candump -L text, BLF, ASC) to a fresh "
+                    "gateway core cycle by cycle and compare every frame it sends with the recorded ones. Exit 0 "
+                    "when identical, 1 at the first difference (printed). With another --config or --geometry: what "
+                    "that version would have done on the recorded inputs.")
+    p.add_argument("log", metavar="LOG", help="the recorded frame log")
+    p.add_argument("--config", metavar="FILE", help="gateway config (TOML) to replay with")
+    p.add_argument("--geometry", metavar="FILE", help="machine file (TOML) to replay with")
+    p.add_argument("--speed-mode", choices=("standard", "diverter"), help="override the config's speed_mode")
+    p.add_argument("--setpoints-only", action="store_true",
+                   help="compare the valve setpoints alone (a SocketCAN log, whose periodic frames the kernel sent)")
+    return p
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """`gateway replay`: 0 identical, 1 a difference, 2 a bad input."""
+    import dataclasses
+
+    from . import replay as rp
+    from .codec import VALVE_MESSAGES
+    from .config import config_problem, load_config
+    from .core import GatewayCore
+
+    cfg = load_config(args.config)
+    if args.speed_mode:
+        cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
+    machine = load_machine(args.geometry or cfg.machine_file)
+    problem = config_problem(cfg, machine)
+    if problem is not None:
+        raise problem
+    if not Path(args.log).is_file():
+        raise UsageError(f"LOG {args.log}: no such file")
+    try:
+        cycles = rp.cycles_of(rp.read_log(args.log))
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"LOG {args.log}: cannot read it as a frame log: {exc}") from None
+    if not cycles:
+        raise UsageError(f"LOG {args.log}: no frames the gateway sent (T): not a gateway's log")
+    logging.getLogger("gateway").setLevel(logging.ERROR)
+    core = GatewayCore(cfg, machine)
+    only = frozenset(core.db.ids[n] for n in VALVE_MESSAGES) if args.setpoints_only else None
+    r = rp.replay(core, cycles, only)
+    print(f"gateway replay: {r.cycles} cycles, {r.identical} identical, {r.frames_compared} frames compared")
+    if r.first is not None:
+        d = r.first
+
+        def show(f: tuple[int, bytes] | None) -> str:
+            return "none" if f is None else f"{f[0]:08X}#{f[1].hex().upper()}"
+
+        print(f"first difference: cycle {d.cycle} (t={d.t_s:.3f} s), frame {d.index}: recorded {show(d.recorded)}, "
+              f"replayed {show(d.replayed)}; {len(r.differing_cycles)} cycles differ")
+    return 0 if r.ok else 1
+
+
 COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[[argparse.Namespace], int]]] = {
     "analyze": (add_analyze_parser, run_analyze),
     "run": (add_run_parser, run_run),
     "bench": (add_bench_parser, run_bench_command),
+    "replay": (add_replay_parser, run_replay),
 }
 """Subcommand name -> (register its parser, run it)."""
 

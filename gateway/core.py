@@ -37,6 +37,9 @@ REJECTED_KEPT = 256
 """How many of the latest rejected frames the core keeps for inspection (bounded: no growth under a flood)."""
 JOYSTICK_ERROR_RAW = 1022
 JOYSTICK_NOT_AVAILABLE_RAW = 1023
+SCHEDULE_EPS_S = 1e-9
+"""A periodic frame is due when now is within this of its time: 0.31 + 0.1 is 0.41000000000000003 in floats,
+and a log's 0.410000 must replay as the cycle it was (gateway replay)."""
 STROKE_TOLERANCE_M = 0.005
 """A rod reading this far outside 0..stroke is a position outside the stroke (sensor or mechanics fault)."""
 
@@ -385,21 +388,21 @@ class GatewayCore:
             frames.append(self.db.encode_valve(i, s, vs, failsafe and s == 0, self.valve_counter))
         self.valve_counter = (self.valve_counter + 1) % 16
         lp = self.config.loop
-        if now_s >= self.next_status_s:
+        if now_s + SCHEDULE_EPS_S >= self.next_status_s:
             self.next_status_s = now_s + lp.status_period_s
             x = pose.x_m if pose is not None and pose.valid else None
             y = pose.y_m if pose is not None and pose.valid else None
             speed = SpeedMode.DIVERTER if self.config.diverter else SpeedMode.STANDARD
             frames.append(self.db.encode_status(state, self.mode, speed, min(max(cap, 0.0), 1.0), x, y,
                                                 flags & 0xFF, rec))  # type: ignore[arg-type]
-        if now_s >= self.next_counters_s:
+        if now_s + SCHEDULE_EPS_S >= self.next_counters_s:
             self.next_counters_s = now_s + lp.counters_period_s
             frames.append(self.db.encode_counters(self.counters))
-        if decision.dm1_changed or now_s >= self.next_dm1_s:
+        if decision.dm1_changed or now_s + SCHEDULE_EPS_S >= self.next_dm1_s:
             self.next_dm1_s = now_s + lp.dm1_period_s
             dm1 = self.db.encode_dm1(decision.lamps, list(decision.dtcs))
             frames.append(dm1[0])
             self.pending_tp = deque((now_s + k * lp.bam_gap_s, f) for k, f in enumerate(dm1[1:], start=1))
-        while self.pending_tp and self.pending_tp[0][0] <= now_s + 1e-9:
+        while self.pending_tp and self.pending_tp[0][0] <= now_s + SCHEDULE_EPS_S:
             frames.append(self.pending_tp.popleft()[1])
         return frames

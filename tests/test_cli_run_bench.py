@@ -256,3 +256,33 @@ def test_a_restart_keeps_the_previous_log_and_rotation_keeps_a_bounded_set(tmp_p
     assert rotated == ["frames.log", "frames.log.1", "frames.log.2", "frames.log.3"], rotated
     assert log.rotations >= 3 and log.failed is None
     assert all((tmp_path / n).stat().st_size <= 2000 + 200 for n in rotated)
+
+
+@pytest.fixture(scope="module")
+def bench_log(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bench")
+    assert cli.main(["bench", "--session", "approach-standard", "--no-plots", "--out", str(out)]) == 0
+    return out / "bench_approach-standard.log"
+
+
+def test_replay_of_a_bench_log_is_identical_and_another_config_shows_where_it_parts(capsys, bench_log, tmp_path):
+    """gateway replay (issue 14): every cycle of the recorded session reproduced frame for frame by a fresh core;
+    with a slower standard speed the first differing frame is named and the exit code is 1."""
+    capsys.readouterr()
+    code, out, err = main(capsys, "replay", str(bench_log))
+    assert code == 0, out + err
+    cycles = int(out.split(" cycles")[0].split()[-1])
+    assert cycles > 2000 and f"{cycles} cycles, {cycles} identical" in out
+    slow = tmp_path / "slow.toml"
+    slow.write_text("[coordination]\nspeed_standard_m_s = 0.3\n", encoding="utf-8")
+    code, out, err = main(capsys, "replay", str(bench_log), "--config", str(slow))
+    assert code == 1 and "first difference: cycle " in out and "recorded 0CFF" in out, out
+
+
+def test_replay_of_something_that_is_not_a_gateway_log_is_a_clear_error(capsys, tmp_path):
+    empty = tmp_path / "frames.log"
+    empty.write_text("(0.000000) vcan0 0CFF1030#D54BFCFFFFFFF0B3 R\n", encoding="utf-8")
+    code, _, err = main(capsys, "replay", str(empty))
+    assert code == 2 and "no frames the gateway sent" in err
+    code, _, err = main(capsys, "replay", str(tmp_path / "absent.log"))
+    assert code == 2 and "no such file" in err
