@@ -410,11 +410,63 @@ def run_replay(args: argparse.Namespace) -> int:
     return 0 if r.ok else 1
 
 
+def add_monitor_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway monitor`: a live view of a running gateway from the bus."""
+    p = subparsers.add_parser(
+        "monitor", help="watch a running gateway from the bus (never sends)",
+        description="A live text view from the bus, beside a running gateway and without disturbing it (it never "
+                    "sends): state, mode, CGD position, caps and flags, the cab's recommendation, active DTCs with "
+                    "their text, setpoints, sensor readings, the joystick, frame rates and rejected frames.")
+    _bus_options(p)
+    p.add_argument("--period", type=_positive, default=1.0, metavar="S", help="refresh every S seconds (default 1)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="stop after this many seconds")
+    return p
+
+
+def run_monitor(args: argparse.Namespace) -> int:
+    """`gateway monitor`: read the bus, print the view every --period (the screen redrawn on a terminal)."""
+    import dataclasses
+    import signal
+
+    from . import runtime
+    from .codec import GatewayDatabase
+    from .config import load_config
+    from .monitor import MonitorView
+
+    cfg = load_config(args.config)
+    bus_cfg = dataclasses.replace(
+        cfg.bus, **{k: v for k, v in (("interface", args.interface), ("channel", args.channel),
+                                      ("bitrate", args.bitrate)) if v is not None})
+    a = cfg.addresses
+    view = MonitorView(GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=cfg.sensor_sas, gateway_sa=a.gateway_sa))
+    bus = runtime.open_bus(bus_cfg)
+    stop = {"now": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    start = time.monotonic()
+    next_show = start + args.period
+    tty = sys.stdout.isatty()
+    try:
+        while not stop["now"] and (args.duration is None or time.monotonic() - start < args.duration):
+            msg = bus.recv(timeout=0.05)
+            if msg is not None and not (msg.is_error_frame or msg.is_remote_frame):
+                view.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+            if time.monotonic() >= next_show:
+                next_show += args.period
+                print(("\x1b[H\x1b[J" if tty else "") + view.render(), flush=True)
+    finally:
+        bus.shutdown()
+    if not tty:
+        print(view.render())
+    return 0
+
+
 COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[[argparse.Namespace], int]]] = {
     "analyze": (add_analyze_parser, run_analyze),
     "run": (add_run_parser, run_run),
     "bench": (add_bench_parser, run_bench_command),
     "replay": (add_replay_parser, run_replay),
+    "monitor": (add_monitor_parser, run_monitor),
 }
 """Subcommand name -> (register its parser, run it)."""
 

@@ -286,3 +286,42 @@ def test_replay_of_something_that_is_not_a_gateway_log_is_a_clear_error(capsys, 
     assert code == 2 and "no frames the gateway sent" in err
     code, _, err = main(capsys, "replay", str(tmp_path / "absent.log"))
     assert code == 2 and "no such file" in err
+
+
+def test_monitor_view_of_a_bench_session_names_state_faults_and_rates(bench_log):
+    """gateway monitor's view, fed the frames of a recorded session: what a technician beside the machine sees."""
+    from gateway import replay as rp
+    from gateway.monitor import MonitorView
+
+    view = MonitorView()
+    for t, i, d, ext, _ in rp.read_log(str(bench_log))[:6000]:
+        view.feed(t, i, d, ext)
+    text = view.render()
+    assert text.startswith("gateway: ACTIVE  COORDINATED  STANDARD  CGD x=")
+    assert "DTCs (amber 0 red 0): none" in text
+    assert "ValveBoomSetpoint 100" in text and "BJM1 50" in text and "GatewayStatus 10" in text
+    assert "rejected:    none" in text
+
+
+def test_monitor_shows_a_dm1s_codes_with_their_text():
+    from gateway.codec import GatewayDatabase
+    from gateway.j1939 import Lamps
+    from gateway.monitor import MonitorView
+    from gateway.safety import Fault
+
+    db = GatewayDatabase()
+    view = MonitorView(db)
+    dtcs = [(Fault.SENSOR_TIMEOUT_ARM.spn, Fault.SENSOR_TIMEOUT_ARM.fmi, 1), (Fault.CLOCK.spn, Fault.CLOCK.fmi, 2)]
+    for k, f in enumerate(db.encode_dm1(Lamps(amber_warning=1, red_stop=1), dtcs)):
+        view.feed(1.0 + 0.05 * k, f.arbitration_id, f.data)
+    text = view.render()
+    assert "DTCs (amber 1 red 1)" in text
+    assert "520202/9 x1  SENSOR_TIMEOUT_ARM: Arm rod sensor: no accepted measurement" in text
+    assert "520303/2 x2  CLOCK: Gateway clock went backwards" in text
+
+
+def test_monitor_runs_beside_a_bus_and_sends_nothing(capsys, channel, listener):
+    code, out, err = main(capsys, "monitor", "--interface", "virtual", "--channel", channel, "--duration", "0.3",
+                          "--period", "0.1")
+    assert code == 0 and "gateway: no GatewayStatus seen" in out
+    assert listener.recv(timeout=0.05) is None
