@@ -131,7 +131,11 @@ class GatewayCore:
         self.twin_cfg = cfg.twin
         self.rod_models = pl.rod_models(self.machine)
         self.twins = [pl.RodTwin() for _ in range(n)]
-        self.twin_verdicts: tuple[pl.RodVerdict, ...] = (pl.RodVerdict(False, True, 0.0),) * n
+        self.twin_verdicts: tuple[pl.RodVerdict, ...] = (pl.QUIET,) * n
+        self._twin_windows = pl.window_cycles(self.twin_cfg, cfg.loop.cycle_s)
+        tol = self.twin_cfg.deadband_tolerance_permille
+        self._open_speeds = [(m.deadband_speed_m_s(1.0, tol), m.deadband_speed_m_s(-1.0, tol))
+                             for m in self.rod_models]
         self._sent_spools: tuple[int, ...] = (0,) * n
         """The spools of the last valve frames: what the valves hold until this cycle's frames."""
         self.supervisor = safety.SupervisorState()
@@ -251,14 +255,15 @@ class GatewayCore:
         spools = self._sent_spools
         targets = pl.target_velocities(self.rod_models, spools, self.machine.hydraulics.pump_capacity_l_min(
             self.config.diverter))
-        active = self.supervisor.active
+        latched_sources = {f.source for f in self.supervisor.active}
         verdicts = []
-        for i, (twin, model, source) in enumerate(zip(self.twins, self.rod_models, safety.CYLINDERS)):
+        for i, (twin, source) in enumerate(zip(self.twins, safety.CYLINDERS)):
             last = self.last_sensor[i]
-            latched = any(f.source == source for f in active)
             reading = last[0] if last is not None and last[1] == now_s else None
-            verdicts.append(pl.step(twin, cfg, model, dt_s, spools[i], targets[i], reading, now_s, latched,
-                                    self.config.loop.cycle_s))
+            s = spools[i]
+            open_speed = 0.0 if s == 0 else self._open_speeds[i][0 if s > 0 else 1]
+            verdicts.append(pl.step(twin, cfg, dt_s, targets[i], open_speed, reading, now_s,
+                                    source in latched_sources, self._twin_windows))
         self.twin_verdicts = tuple(verdicts)
 
     def _pose(self) -> co.Pose | None:

@@ -96,7 +96,8 @@ class RodModel:
         return velocity_for_flow_m_s(self.cylinder, flow_l_min)
 
     def deadband_speed_m_s(self, spool_permille: float, tolerance_permille: float) -> float:
-        """How far the true speed may lie from the model's because of the deadband's uncertainty (0 when closed)."""
+        """How far the true speed may lie from the model's because of the deadband's uncertainty (0 when closed);
+        it depends only on the spool's sign, so the core computes both once."""
         if spool_permille == 0.0:
             return 0.0
         q = self.valve.flow_at_full_l_min * tolerance_permille / (SPOOL_FULL - self.valve.deadband_permille)
@@ -134,6 +135,9 @@ class RodTwin:
     bound_m: float = 0.0
     agree_since_s: float | None = None
     verdict: RodVerdict | None = None
+    decay_dt_s: float = -1.0
+    decay: float = 0.0
+    """The lag's decay over the last dt (the cycle is nearly always the same: computed once)."""
 
 
 @dataclass(frozen=True)
@@ -148,6 +152,10 @@ class RodVerdict:
     """The larger |residual| / (allowance + floor) of the two windows: the margin (alarm above 1)."""
 
 
+QUIET = RodVerdict(False, True, 0.0)
+"""No alarm, agreeing, no residual: before a rod's first reading."""
+
+
 def _rebase(twin: RodTwin) -> None:
     """Forget the windows' sums: after a recovery the residual counts from the agreed readings on."""
     twin.history.clear()
@@ -155,23 +163,32 @@ def _rebase(twin: RodTwin) -> None:
     twin.unmatched_m = 0.0
 
 
+def window_cycles(cfg: TwinConfig, cycle_s: float) -> tuple[int, int, int]:
+    """The three windows in cycles (short, medium, long)."""
+    return tuple(max(1, round(w / cycle_s)) for w in (cfg.short_window_s, cfg.medium_window_s,
+                                                     cfg.long_window_s))  # type: ignore[return-value]
+
+
 def _window(twin: RodTwin, cycles: int) -> tuple[float, float]:
     """(residual, allowance) summed over the last `cycles` cycles (fewer at start-up)."""
     h = twin.history
     if not h:
         return 0.0, 0.0
-    k = min(cycles, len(h) - 1)
-    old_r, old_a = h[-1 - k]
+    old_r, old_a = h[-1 - min(cycles, len(h) - 1)]
     return twin.cum_residual_m - old_r, twin.cum_allowance_m - old_a
 
 
-def step(twin: RodTwin, cfg: TwinConfig, model: RodModel, dt_s: float, spool_permille: float, v_target_m_s: float,
-         reading_m: float | None, now_s: float, latched: bool, cycle_s: float) -> RodVerdict:
-    """Advance one rod's twin by a cycle of dt_s in which spool_permille was held (its target v_target_m_s);
-    reading_m is the rod's new integrity-checked reading of this cycle, None if no frame came."""
+def step(twin: RodTwin, cfg: TwinConfig, dt_s: float, v_target_m_s: float, open_speed_m_s: float,
+         reading_m: float | None, now_s: float, latched: bool, windows: tuple[int, int, int]) -> RodVerdict:
+    """Advance one rod's twin by a cycle of dt_s in which its spool was held: v_target_m_s the velocity it asks
+    for, open_speed_m_s the deadband's speed uncertainty (0 with the valve closed: RodModel.deadband_speed_m_s);
+    reading_m the rod's new integrity-checked reading of this cycle, None if no frame came; windows from
+    window_cycles()."""
     v0 = twin.v_model_m_s
     if dt_s > 0.0:
-        decay = math.exp(-dt_s / cfg.lag_s)
+        if dt_s != twin.decay_dt_s:
+            twin.decay_dt_s, twin.decay = dt_s, math.exp(-dt_s / cfg.lag_s)
+        decay = twin.decay
         v1 = v_target_m_s + (v0 - v_target_m_s) * decay
         moved = v_target_m_s * dt_s + (v0 - v_target_m_s) * cfg.lag_s * (1.0 - decay)
     else:
@@ -182,25 +199,27 @@ def step(twin: RodTwin, cfg: TwinConfig, model: RodModel, dt_s: float, spool_per
     if twin.reading_m is None:
         if reading_m is not None:
             twin.reading_m = reading_m
-        twin.verdict = RodVerdict(False, True, 0.0)
-        return twin.verdict
-    open_speed = model.deadband_speed_m_s(spool_permille, cfg.deadband_tolerance_permille)
-    twin.cum_allowance_m += (cfg.gain_tolerance * abs(moved) + open_speed * dt_s
+        twin.verdict = QUIET
+        return QUIET
+    twin.cum_allowance_m += (cfg.gain_tolerance * abs(moved) + open_speed_m_s * dt_s
                              + cfg.lag_tolerance_s * abs(v1 - v0))
     twin.unmatched_m += moved
     if reading_m is not None:
         twin.cum_residual_m += (reading_m - twin.reading_m) - twin.unmatched_m
         twin.reading_m, twin.unmatched_m = reading_m, 0.0
-    n_long = max(1, round(cfg.long_window_s / cycle_s))
-    n_short = max(1, round(cfg.short_window_s / cycle_s))
-    n_medium = max(1, round(cfg.medium_window_s / cycle_s))
-    twin.history.append((twin.cum_residual_m, twin.cum_allowance_m))
-    while len(twin.history) > n_long + 1:
-        twin.history.popleft()
+    h = twin.history
+    h.append((twin.cum_residual_m, twin.cum_allowance_m))
+    n_short, n_medium, n_long = windows
+    if len(h) > n_long + 1:
+        h.popleft()
     ratio = 0.0
-    for n in (n_short, n_medium, n_long):
-        r, a = _window(twin, n)
-        ratio = max(ratio, abs(r) / (a + cfg.floor_m))
+    last = len(h) - 1
+    floor = cfg.floor_m
+    for n in windows:
+        old_r, old_a = h[-1 - min(n, last)]
+        r = abs(twin.cum_residual_m - old_r) / (twin.cum_allowance_m - old_a + floor)
+        if r > ratio:
+            ratio = r
     alarm = ratio > 1.0
     if not latched:
         if twin.ref_m is not None:
@@ -215,7 +234,7 @@ def step(twin: RodTwin, cfg: TwinConfig, model: RodModel, dt_s: float, spool_per
     if twin.ref_m is None:
         r, a = _window(twin, n_short)
         twin.ref_m = twin.reading_m + twin.unmatched_m - r
-        twin.bound_m = a + cfg.floor_m
+        twin.bound_m = a + floor
     if reading_m is None:
         prev = twin.verdict
         twin.verdict = RodVerdict(alarm, prev.agrees if prev is not None else False, ratio)
@@ -230,5 +249,5 @@ def step(twin: RodTwin, cfg: TwinConfig, model: RodModel, dt_s: float, spool_per
     return twin.verdict
 
 
-__all__ = ["BOUNDS", "RodModel", "RodTwin", "RodVerdict", "TwinConfig", "rod_models", "step",
-           "target_velocities"]
+__all__ = ["BOUNDS", "QUIET", "RodModel", "RodTwin", "RodVerdict", "TwinConfig", "rod_models", "step",
+           "target_velocities", "window_cycles"]
