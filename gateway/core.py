@@ -1,7 +1,8 @@
 """The gateway's cycle as a pure step: received frames in, frames to send out; no bus, no clock.
 
-    decode (codec) -> integrity events and counters -> Kalman filters (estimator) -> pose
-    -> candidate command (coordinator) -> supervisor (safety) -> setpoints, neutral unless ACTIVE
+    decode (codec) -> integrity events and counters -> Kalman filters (estimator) -> the twin's check of each
+    rod against the spools sent (plausibility) -> pose -> candidate command (coordinator) -> supervisor
+    (safety) -> setpoints, neutral unless ACTIVE
     -> final actuator clamp -> valve frames every cycle, status / counters / DM1 on their periods.
 
 The runner (gateway.runtime) owns the bus and the clock and calls step() once per cycle; the bench, the
