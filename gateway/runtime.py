@@ -160,8 +160,30 @@ class FrameLog:
             self._writer = None
 
 
+def watchdog_every_cycles(cycle_s: float, environ: dict[str, str] | None = None) -> int:
+    """How many cycles between WATCHDOG=1 pings: a quarter of systemd's WATCHDOG_USEC (the unit's WatchdogSec),
+    so a ping late by a few cycles is still in time; 20 (200 ms) when systemd asks for no watchdog."""
+    env = os.environ if environ is None else environ
+    try:
+        usec = int(env.get("WATCHDOG_USEC", "0"))
+    except ValueError:
+        usec = 0
+    if usec <= 0:
+        return 20
+    return max(1, int(usec / 1e6 / 4 / cycle_s))
+
+
+def status_text(core: GatewayCore) -> str:
+    """The one line `systemctl status` shows (sd_notify STATUS=): state, mode, active faults."""
+    r = core.report
+    if r is None:
+        return "starting"
+    faults = ",".join(sorted(f.name for f in r.active_faults)) or "no faults"
+    return f"{r.state.name} {r.mode.name} {faults}"
+
+
 class SystemdNotifier:
-    """sd_notify over $NOTIFY_SOCKET (READY, WATCHDOG); a no-op when not started by systemd."""
+    """sd_notify over $NOTIFY_SOCKET (READY, WATCHDOG, STATUS, STOPPING); a no-op when not started by systemd."""
 
     def __init__(self) -> None:
         addr = os.environ.get("NOTIFY_SOCKET")
@@ -170,9 +192,12 @@ class SystemdNotifier:
         if addr:
             self._addr = "\0" + addr[1:] if addr.startswith("@") else addr
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            # never wait for systemd: a full notify queue would block sendto and stall the control loop
+            self._sock.setblocking(False)
 
     def notify(self, message: str) -> None:
-        """Send one notification; failures are ignored (systemd's watchdog then acts)."""
+        """Send one notification without blocking; failures (a full queue included) are ignored: a missed
+        WATCHDOG=1 is what systemd's watchdog is for, a stalled loop is not."""
         if self._sock is not None:
             try:
                 self._sock.sendto(message.encode(), self._addr)
@@ -389,6 +414,9 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
     use_bcm = bcm_wanted(bus) if bcm is None else bcm
     periodic = make_bcm(core, bus) if use_bcm else None
     systemd = SystemdNotifier()
+    ping_every = watchdog_every_cycles(cycle)
+    status_every = max(1, round(1.0 / cycle))
+    last_status = ""
     freeze_heap()
     systemd.notify("READY=1")
     start = clock()
@@ -427,8 +455,13 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
                 if log.failed is not None and Fault.LOG_FAILED not in core.advisories:
                     core.advisories.add(Fault.LOG_FAILED)
             stats.cycles += 1
-            if stats.cycles % 20 == 0:
+            if stats.cycles % ping_every == 0:
                 systemd.notify("WATCHDOG=1")
+            if stats.cycles % status_every == 0:
+                text = status_text(core)
+                if text != last_status:
+                    last_status = text
+                    systemd.notify(f"STATUS={text}")
             if on_cycle is not None:
                 on_cycle(core)
             deadline += cycle
@@ -439,6 +472,7 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
                 stats.overruns += 1
                 deadline = clock()
     finally:
+        systemd.notify("STOPPING=1")
         if periodic is not None:
             periodic.stop()
     return stats

@@ -3,6 +3,7 @@ bus that is not up yet (issue 14). Skipped only where systemd-analyze is absent.
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -83,3 +84,101 @@ def test_under_systemd_the_log_carries_journald_priorities_and_no_timestamp():
             "log.debug('hidden')\nlog.error('bad')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60, cwd=ROOT)
     assert r.stderr.splitlines() == ["<6>gateway: state READY", "<4>gateway: faults: X", "<3>gateway: bad"]
+
+
+def test_a_notify_socket_nobody_reads_never_stalls_the_loop(tmp_path):
+    """systemd busy or gone: its datagram queue fills (about ten messages) and a blocking sendto would stop the
+    control loop. The notifier never waits: the loop runs its time and its cycles."""
+    import socket
+
+    import can
+
+    from gateway import runtime
+    from gateway.config import GatewayConfig
+    from gateway.core import GatewayCore
+    from gateway.kinematics import load_machine
+
+    path = str(tmp_path / "notify")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    old = {k: os.environ.get(k) for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
+    os.environ.update(NOTIFY_SOCKET=path, WATCHDOG_USEC="40000")      # a ping every cycle: ~100 messages
+    bus = can.Bus(interface="virtual", channel=f"notify-full-{os.getpid()}", ignore_config=True)
+    import threading
+
+    result: dict = {}
+    core = GatewayCore(GatewayConfig(), load_machine())
+    loop = threading.Thread(target=lambda: result.update(stats=runtime.run_realtime(core, bus, duration_s=1.0,
+                                                                                    bcm=False)), daemon=True)
+    try:
+        loop.start()
+        loop.join(10.0)
+        assert not loop.is_alive(), "the control loop is stuck in sd_notify"
+        stats = result["stats"]
+    finally:
+        bus.shutdown()
+        sock.close()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    assert stats.cycles >= 50
+
+
+def test_the_watchdog_is_pinged_at_a_quarter_of_systemds_period():
+    from gateway.runtime import watchdog_every_cycles
+
+    assert watchdog_every_cycles(0.01, {"WATCHDOG_USEC": "2000000"}) == 50      # WatchdogSec=2s: every 0.5 s
+    assert watchdog_every_cycles(0.01, {"WATCHDOG_USEC": "100000"}) == 2
+    assert watchdog_every_cycles(0.01, {}) == 20 and watchdog_every_cycles(0.01, {"WATCHDOG_USEC": "x"}) == 20
+
+
+def test_run_tells_systemd_ready_status_watchdog_and_stopping(tmp_path):
+    """sd_notify as the unit's Type=notify expects: READY=1, STATUS= when the state changes, WATCHDOG=1 within
+    the period systemd asked for, STOPPING=1 at the end."""
+    import socket
+
+    import can
+
+    from gateway import runtime
+    from gateway.config import GatewayConfig
+    from gateway.core import GatewayCore
+    from gateway.kinematics import load_machine
+
+    import threading
+
+    path = str(tmp_path / "notify")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(0.2)
+    got: list[str] = []
+    done = threading.Event()
+
+    def read() -> None:                                 # systemd's side: it reads as the messages come
+        while not done.is_set():
+            try:
+                got.append(sock.recv(4096).decode())
+            except socket.timeout:
+                pass
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    old = {k: os.environ.get(k) for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
+    os.environ.update(NOTIFY_SOCKET=path, WATCHDOG_USEC="200000")
+    bus = can.Bus(interface="virtual", channel=f"notify-{os.getpid()}", ignore_config=True)
+    try:
+        runtime.run_realtime(GatewayCore(GatewayConfig(), load_machine()), bus, duration_s=1.2, bcm=False)
+    finally:
+        bus.shutdown()
+        done.set()
+        reader.join()
+        sock.close()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    assert got[0] == "READY=1" and got[-1] == "STOPPING=1"
+    assert "STATUS=INIT COORDINATED no faults" in got
+    assert got.count("WATCHDOG=1") >= 15                # every 50 ms (a quarter of 200 ms) for 1.2 s
