@@ -153,10 +153,10 @@ class GatewayCore:
         self._reject_logged_s: dict[RejectReason, float] = {}
         self.frames_received = 0
         self.clock_steps_back = 0
+        """Cycles whose time lay before the previous cycle's (each one a CLOCK fault)."""
         self.advisories: set[safety.Fault] = set()
         """Conditions the shell reports that the DM1 must carry without stopping the machine (the frame log
         failing: runtime sets Fault.LOG_FAILED)."""
-        """Cycles whose time lay before the previous cycle's (each one a CLOCK fault)."""
         self._watched_buttons = (cfg.buttons.enable, cfg.buttons.mode_toggle)
         # Whether any joystick frame of this cycle, not only the latest, reported error (1022) / n.a. (1023).
         self._js_error = False
@@ -367,6 +367,7 @@ class GatewayCore:
 
     def neutral_frames(self) -> list[Frame]:
         """Valve frames commanding neutral with the fail-safe bit: what the gateway sends when it stops."""
+        self._sent_spools = (0,) * len(ACTUATORS)
         frames = [self.db.encode_valve(i, 0, ValveState.BLOCK, True, self.valve_counter) for i in range(len(ACTUATORS))]
         self.valve_counter = (self.valve_counter + 1) % 16
         return frames
