@@ -184,6 +184,31 @@ def _bus_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bitrate", type=int, help="bit rate, bit/s (overrides the config)")
 
 
+def _bus_config(cfg: Any, args: argparse.Namespace) -> Any:
+    """The config's bus with the command line's --interface/--channel/--bitrate over it."""
+    import dataclasses
+
+    return dataclasses.replace(cfg.bus, **{k: v for k, v in (("interface", args.interface), ("channel", args.channel),
+                                                             ("bitrate", args.bitrate)) if v is not None})
+
+
+def _checked_setup(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(config, machine) from --config, --speed-mode and --geometry, refused as a whole (exit 2) when a bound or the
+    machine's limit is crossed: what `run` and `replay` both start from."""
+    import dataclasses
+
+    from .config import config_problem, load_config
+
+    cfg = load_config(args.config)
+    if args.speed_mode:
+        cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
+    machine = load_machine(args.geometry or cfg.machine_file)
+    problem = config_problem(cfg, machine)
+    if problem is not None:
+        raise problem
+    return cfg, machine
+
+
 def add_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register `gateway run`: the gateway on a CAN bus."""
     p = subparsers.add_parser(
@@ -251,24 +276,14 @@ def version_text(machine_file: str | None = None) -> str:
 
 def run_run(args: argparse.Namespace) -> int:
     """`gateway run`: load and check everything first (nothing is sent on a bad input), then loop."""
-    import dataclasses
     import signal
 
     from . import runtime
-    from .config import config_problem, load_config
     from .core import GatewayCore
 
     setup_logging(args.log_level)
-    cfg = load_config(args.config)
-    bus_cfg = dataclasses.replace(
-        cfg.bus, **{k: v for k, v in (("interface", args.interface), ("channel", args.channel),
-                                      ("bitrate", args.bitrate)) if v is not None})
-    if args.speed_mode:
-        cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
-    machine = load_machine(args.geometry or cfg.machine_file)
-    problem = config_problem(cfg, machine)
-    if problem is not None:
-        raise problem
+    cfg, machine = _checked_setup(args)
+    bus_cfg = _bus_config(cfg, args)
     core = GatewayCore(cfg, machine)
     log = runtime.FrameLog(args.log, channel=bus_cfg.channel or "can0") if args.log else None
     bus = runtime.open_bus(bus_cfg)
@@ -372,20 +387,11 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_replay(args: argparse.Namespace) -> int:
     """`gateway replay`: 0 identical, 1 a difference, 2 a bad input."""
-    import dataclasses
-
     from . import replay as rp
     from .codec import VALVE_MESSAGES
-    from .config import config_problem, load_config
     from .core import GatewayCore
 
-    cfg = load_config(args.config)
-    if args.speed_mode:
-        cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
-    machine = load_machine(args.geometry or cfg.machine_file)
-    problem = config_problem(cfg, machine)
-    if problem is not None:
-        raise problem
+    cfg, machine = _checked_setup(args)
     if not Path(args.log).is_file():
         raise UsageError(f"LOG {args.log}: no such file")
     try:
@@ -425,7 +431,6 @@ def add_monitor_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_monitor(args: argparse.Namespace) -> int:
     """`gateway monitor`: read the bus, print the view every --period (the screen redrawn on a terminal)."""
-    import dataclasses
     import signal
 
     from . import runtime
@@ -434,9 +439,7 @@ def run_monitor(args: argparse.Namespace) -> int:
     from .monitor import MonitorView
 
     cfg = load_config(args.config)
-    bus_cfg = dataclasses.replace(
-        cfg.bus, **{k: v for k, v in (("interface", args.interface), ("channel", args.channel),
-                                      ("bitrate", args.bitrate)) if v is not None})
+    bus_cfg = _bus_config(cfg, args)
     a = cfg.addresses
     view = MonitorView(GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=cfg.sensor_sas, gateway_sa=a.gateway_sa))
     bus = runtime.open_bus(bus_cfg)

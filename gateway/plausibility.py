@@ -37,7 +37,7 @@ from typing import Mapping, Sequence
 
 from .bounds import Bound
 from .kinematics.geometry import Cylinder, Machine
-from .valve import SPOOL_FULL, ValveCharacteristic, machine_valves, velocity_for_flow_m_s
+from .valve import SPOOL_FULL, ValveCharacteristic, machine_valves, pump_scale, velocity_for_flow_m_s
 
 
 @dataclass(frozen=True)
@@ -113,8 +113,7 @@ def target_velocities(models: Sequence[RodModel], spools_permille: Sequence[floa
                       pump_capacity_l_min: float | None) -> tuple[float, ...]:
     """The rod velocities the spools ask for, with the pump's common scale when it cannot supply them all."""
     flows = [m.valve.flow_l_min(float(s)) for m, s in zip(models, spools_permille)]
-    demand = sum(abs(q) for q in flows)
-    scale = 1.0 if pump_capacity_l_min is None or demand <= pump_capacity_l_min else pump_capacity_l_min / demand
+    scale = pump_scale(flows, pump_capacity_l_min)
     return tuple(m.velocity_m_s(q * scale) for m, q in zip(models, flows))
 
 
@@ -149,7 +148,7 @@ class RodVerdict:
     agrees: bool
     """No fault latched, or the readings have agreed with the twin's position for agree_s."""
     ratio: float
-    """The larger |residual| / (allowance + floor) of the two windows: the margin (alarm above 1)."""
+    """The largest |residual| / (allowance + floor) of the three windows: the margin (alarm above 1)."""
 
 
 QUIET = RodVerdict(False, True, 0.0)
@@ -209,17 +208,14 @@ def step(twin: RodTwin, cfg: TwinConfig, dt_s: float, v_target_m_s: float, open_
         twin.reading_m, twin.unmatched_m = reading_m, 0.0
     h = twin.history
     h.append((twin.cum_residual_m, twin.cum_allowance_m))
-    n_short, n_medium, n_long = windows
+    n_short, _, n_long = windows
     if len(h) > n_long + 1:
         h.popleft()
-    ratio = 0.0
-    last = len(h) - 1
     floor = cfg.floor_m
+    ratio = 0.0
     for n in windows:
-        old_r, old_a = h[-1 - min(n, last)]
-        r = abs(twin.cum_residual_m - old_r) / (twin.cum_allowance_m - old_a + floor)
-        if r > ratio:
-            ratio = r
+        r, a = _window(twin, n)
+        ratio = max(ratio, abs(r) / (a + floor))
     alarm = ratio > 1.0
     if not latched:
         if twin.ref_m is not None:

@@ -9,6 +9,7 @@ annulus area when retracting (eq. 7).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterable
 
 from .kinematics.cylinders import M3_S_TO_L_MIN
 from .kinematics.geometry import Cylinder, Machine
@@ -40,6 +41,14 @@ class ValveCharacteristic:
             return 0.0
         s = self.deadband_permille + (SPOOL_FULL - self.deadband_permille) * min(q / self.flow_at_full_l_min, 1.0)
         return s if flow_l_min > 0 else -s
+
+
+def pump_scale(flows_l_min: Iterable[float], pump_capacity_l_min: float | None) -> float:
+    """The one factor on every section's flow when the pump cannot supply their sum (1.0 when it can, or unlimited)."""
+    demand = sum(abs(q) for q in flows_l_min)
+    if pump_capacity_l_min is None or demand <= pump_capacity_l_min:
+        return 1.0
+    return max(pump_capacity_l_min, 0.0) / demand
 
 
 def velocity_for_flow_m_s(cylinder: Cylinder, flow_l_min: float) -> float:

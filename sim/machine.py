@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 from gateway.kinematics.cylinders import cylinder_lengths, joint_angles_from_lengths
 from gateway.kinematics.geometry import Machine
 from gateway.kinematics.inverse import forward, solve_position
-from gateway.valve import ValveCharacteristic, machine_valves, velocity_for_flow_m_s
+from gateway.valve import ValveCharacteristic, machine_valves, pump_scale, velocity_for_flow_m_s
 
 Triple = tuple[float, float, float]
 
@@ -79,10 +79,7 @@ def section_flows_l_min(params: MachineParams, spool_permille: Triple,
                         pump_capacity_l_min: float | None) -> tuple[Triple, float]:
     """Flows of the three sections for a spool command, scaled down together when the pump cannot supply them."""
     flows = [v.flow_l_min(float(s)) for v, s in zip(params.valves, spool_permille)]
-    demand = sum(abs(q) for q in flows)
-    scale = 1.0
-    if pump_capacity_l_min is not None and demand > pump_capacity_l_min:
-        scale = max(pump_capacity_l_min, 0.0) / demand
+    scale = pump_scale(flows, pump_capacity_l_min)
     return (flows[0] * scale, flows[1] * scale, flows[2] * scale), scale
 
 

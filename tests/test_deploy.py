@@ -86,7 +86,7 @@ def test_under_systemd_the_log_carries_journald_priorities_and_no_timestamp():
     assert r.stderr.splitlines() == ["<6>gateway: state READY", "<4>gateway: faults: X", "<3>gateway: bad"]
 
 
-def test_a_notify_socket_nobody_reads_never_stalls_the_loop(tmp_path):
+def test_a_notify_socket_nobody_reads_never_stalls_the_loop(tmp_path, monkeypatch):
     """systemd busy or gone: its datagram queue fills (about ten messages) and a blocking sendto would stop the
     control loop. The notifier never waits: the loop runs its time and its cycles."""
     import socket
@@ -101,8 +101,8 @@ def test_a_notify_socket_nobody_reads_never_stalls_the_loop(tmp_path):
     path = str(tmp_path / "notify")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
-    old = {k: os.environ.get(k) for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
-    os.environ.update(NOTIFY_SOCKET=path, WATCHDOG_USEC="40000")      # a ping every cycle: ~100 messages
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    monkeypatch.setenv("WATCHDOG_USEC", "40000")                       # a ping every cycle: ~100 messages
     bus = can.Bus(interface="virtual", channel=f"notify-full-{os.getpid()}", ignore_config=True)
     import threading
 
@@ -118,11 +118,6 @@ def test_a_notify_socket_nobody_reads_never_stalls_the_loop(tmp_path):
     finally:
         bus.shutdown()
         sock.close()
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
     assert stats.cycles >= 50
 
 
@@ -134,7 +129,7 @@ def test_the_watchdog_is_pinged_at_a_quarter_of_systemds_period():
     assert watchdog_every_cycles(0.01, {}) == 20 and watchdog_every_cycles(0.01, {"WATCHDOG_USEC": "x"}) == 20
 
 
-def test_run_tells_systemd_ready_status_watchdog_and_stopping(tmp_path):
+def test_run_tells_systemd_ready_status_watchdog_and_stopping(tmp_path, monkeypatch):
     """sd_notify as the unit's Type=notify expects: READY=1, STATUS= when the state changes, WATCHDOG=1 within
     the period systemd asked for, STOPPING=1 at the end."""
     import socket
@@ -164,8 +159,8 @@ def test_run_tells_systemd_ready_status_watchdog_and_stopping(tmp_path):
 
     reader = threading.Thread(target=read)
     reader.start()
-    old = {k: os.environ.get(k) for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
-    os.environ.update(NOTIFY_SOCKET=path, WATCHDOG_USEC="200000")
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")
     bus = can.Bus(interface="virtual", channel=f"notify-{os.getpid()}", ignore_config=True)
     try:
         runtime.run_realtime(GatewayCore(GatewayConfig(), load_machine()), bus, duration_s=1.2, bcm=False)
@@ -174,11 +169,6 @@ def test_run_tells_systemd_ready_status_watchdog_and_stopping(tmp_path):
         done.set()
         reader.join()
         sock.close()
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
     assert got[0] == "READY=1" and got[-1] == "STOPPING=1"
     assert "STATUS=INIT COORDINATED no faults" in got
     assert got.count("WATCHDOG=1") >= 15                # every 50 ms (a quarter of 200 ms) for 1.2 s
