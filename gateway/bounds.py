@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from .errors import ConfigError
 
@@ -47,6 +47,20 @@ def message_periods_s() -> Mapping[str, float]:
 
     db = cantools.database.load_file(str(DBC_PATH))
     return {m.name: m.cycle_time / 1000.0 for m in db.messages if m.cycle_time}
+
+
+def period_s(message: str) -> float:
+    """One cyclic message's period (s) from the DBC."""
+    return message_periods_s()[message]
+
+
+def dbc_period(*messages: str) -> Callable[[], float]:
+    """A dataclass default_factory: the longest DBC period of these messages, read when a default is needed."""
+    return functools.partial(_longest_period_s, messages)
+
+
+def _longest_period_s(messages: tuple[str, ...]) -> float:
+    return max(period_s(m) for m in messages)
 
 
 def check(obj: Any, bounds: Mapping[str, Bound], section: str, source: str,

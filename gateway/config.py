@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 
 from . import bounds
 from .actuators import ACTUATORS
-from .bounds import Bound
+from .bounds import Bound, dbc_period
 from .coordinator import BOUNDS as COORDINATION_BOUNDS
 from .coordinator import CoordinatorConfig
 from .errors import ConfigError, read_toml
@@ -54,10 +54,11 @@ class LoopConfig:
     """Cycle and transmit periods."""
 
     cycle_s: float = 0.010
-    status_period_s: float = 0.100
-    counters_period_s: float = 1.0
-    dm1_period_s: float = 1.0
     bam_gap_s: float = 0.050
+    status_period_s: float = field(default_factory=dbc_period("GatewayStatus"))
+    """The gateway's own transmit periods are the DBC's GenMsgCycleTime (not settings: edit the DBC)."""
+    counters_period_s: float = field(default_factory=dbc_period("GatewayCounters"))
+    dm1_period_s: float = field(default_factory=dbc_period("DM1"))
 
 
 LOOP_BOUNDS: dict[str, Bound] = {
@@ -138,7 +139,8 @@ def _section(cls: type[T], table: Any, source: str, name: str) -> T:
     """Build a dataclass from a TOML table, refusing unknown keys and badly typed values."""
     if not isinstance(table, dict):
         raise ConfigError(source, name, "must be a table (a [section])")
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    fields = {f.name: f for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+              if (name, f.name) not in NOT_SETTINGS}
     values: dict[str, Any] = {}
     for key, value in table.items():
         if key not in fields:
@@ -151,6 +153,22 @@ def _section(cls: type[T], table: Any, source: str, name: str) -> T:
         raise ConfigError(source, name, str(exc)) from None
 
 
+NOT_SETTINGS: dict[tuple[str, str], str] = {
+    ("estimator", "timeout_s"): "not a setting of its own: the filter uses the safety section's sensor timeout "
+                                "(safety.sensor_timeout_periods; one timeout per sensor)",
+    **{("safety", f"{src}_timeout_s"): f"the timeout is written in missed periods now: "
+                                       f"safety.{src}_timeout_periods (the period is the DBC's)"
+       for src in ("joystick", "sensor")},
+    **{(section, key): f"the DBC's GenMsgCycleTime of {message} (edit dbc/lp19_gateway.dbc, not the config)"
+       for section, key, message in (("safety", "joystick_period_s", "BJM1"),
+                                     ("safety", "sensor_period_s", "the position messages"),
+                                     ("loop", "status_period_s", "GatewayStatus"),
+                                     ("loop", "counters_period_s", "GatewayCounters"),
+                                     ("loop", "dm1_period_s", "DM1"))},
+}
+"""Keys a file cannot set, and why: values derived from another source, and renamed settings."""
+
+
 def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
     """Build and check a GatewayConfig from parsed TOML."""
     sections = {"bus": BusConfig, "addresses": AddressConfig, "loop": LoopConfig, "buttons": ButtonConfig,
@@ -160,11 +178,11 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
     for key in data:
         if key not in sections and key not in top:
             raise ConfigError(source, key, f"unknown section (known: {', '.join(sorted(set(sections) | top))})")
+    for (section, key), why in NOT_SETTINGS.items():
+        if isinstance(data.get(section), dict) and key in data[section]:
+            raise ConfigError(source, f"{section}.{key}", why)
     built = {name: _section(cls, data[name], source, name) for name, cls in sections.items() if name in data}
     speed_mode = data.get("speed_mode", "standard")
-    if "estimator" in data and isinstance(data["estimator"], dict) and "timeout_s" in data["estimator"]:
-        raise ConfigError(source, "estimator.timeout_s", "not a setting of its own: the filter uses "
-                                                         "safety.sensor_timeout_s (one timeout per sensor)")
     if "safety" in built:
         est = built.get("estimator", EstimatorConfig())
         built["estimator"] = dataclasses.replace(est, timeout_s=built["safety"].sensor_timeout_s)

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field, replace
 from enum import Enum, IntEnum
 from typing import Mapping
 
-from gateway.actuators import ACTUATORS
-from gateway.bounds import Bound
+from gateway.actuators import ACTUATORS, SENSOR_MESSAGES
+from gateway.bounds import Bound, dbc_period
 from gateway.protocol import State
 from gateway.estimator import EstimatorConfig
 from gateway.j1939 import Lamps
@@ -178,12 +178,12 @@ joystick has neither counter; such a verdict on it is a decoding error, raised a
 
 @dataclass(frozen=True)
 class Limits:
-    """Supervisor thresholds, stated as data."""
+    """Supervisor thresholds, stated as data; the timeouts as missed periods of the DBC's cycle times."""
 
-    joystick_timeout_s: float = 0.060
-    """3 missed periods of the 20 ms joystick message."""
-    sensor_timeout_s: float = 0.050
-    """5 missed periods of the 10 ms sensor messages (age of the last accepted measurement)."""
+    joystick_timeout_periods: float = 3.0
+    """Missed BJM1 periods (20 ms in the DBC) before JOYSTICK_TIMEOUT."""
+    sensor_timeout_periods: float = 5.0
+    """Missed position-message periods (10 ms) before a sensor's TIMEOUT (age of the last accepted measurement)."""
     startup_timeout_s: float = 2.0
     """After boot, sources still silent after this long raise their faults."""
     integrity_count_up: int = 1
@@ -195,14 +195,28 @@ class Limits:
     integrity_count_max: int = 5
     """Counter saturation: recovery needs at most this many good frames."""
     occurrence_count_max: int = OCCURRENCE_COUNT_MAX
+    joystick_period_s: float = field(default_factory=dbc_period("BJM1"))
+    """BJM1's GenMsgCycleTime, resolved once when the limits are made: not a setting (the DBC is the source)."""
+    sensor_period_s: float = field(default_factory=dbc_period(*SENSOR_MESSAGES))
+    """The longest position message's GenMsgCycleTime; not a setting either."""
+
+    @property
+    def joystick_timeout_s(self) -> float:
+        """The joystick timeout in seconds: periods × the DBC's period."""
+        return self.joystick_timeout_periods * self.joystick_period_s
+
+    @property
+    def sensor_timeout_s(self) -> float:
+        """The sensor timeout in seconds (also the estimator's)."""
+        return self.sensor_timeout_periods * self.sensor_period_s
 
 
 LIMIT_BOUNDS: Mapping[str, Bound] = {
-    "joystick_timeout_s": Bound(2, 5, "more than one period, or every frame trips it; at most 5 missed periods: at "
-                                      "the diverter's 0.67 m/s, 5 × 20 ms is 67 mm on a command nobody confirms",
-                                per="BJM1"),
-    "sensor_timeout_s": Bound(2, 8, "more than one period; at most 8 missed periods: at a rod's 0.3 m/s, 8 × 10 ms is "
-                                    "24 mm of dead reckoning", per="CylBoomPosition"),
+    "joystick_timeout_periods": Bound(2, 5, "more than one period, or every frame trips it; at most 5 missed "
+                                            "periods: at the diverter's 0.67 m/s, 5 × 20 ms is 67 mm on a command "
+                                            "nobody confirms"),
+    "sensor_timeout_periods": Bound(2, 8, "more than one period; at most 8 missed periods: at a rod's 0.3 m/s, "
+                                          "8 × 10 ms is 24 mm of dead reckoning"),
     "startup_timeout_s": Bound(0.1, 10.0, "long enough for the nodes to boot, short enough that a missing one is "
                                           "reported before an operator waits on it"),
     "integrity_count_up": Bound(1, 5, "a bad frame counts at least once"),

@@ -19,6 +19,8 @@ from gateway.codec import (
     OtherFrame,
 )
 
+from gateway.actuators import SENSOR_MESSAGES
+from gateway.bounds import dbc_period
 from gateway.kinematics.cylinders import joint_angles_from_lengths
 from gateway.kinematics.geometry import Machine
 from gateway.kinematics.inverse import forward
@@ -42,8 +44,9 @@ class NodeConfig:
     pump_capacity_l_min: float | None = 300.0
     """None: no pump limit."""
     max_substep_s: float = 0.001
-    sensor_period_s: float = 0.010
-    joystick_period_s: float = 0.020
+    sensor_period_s: float = field(default_factory=dbc_period(*SENSOR_MESSAGES))
+    """The machine's nodes send at the DBC's cycle times."""
+    joystick_period_s: float = field(default_factory=dbc_period("BJM1"))
     trace_period_s: float = 0.0
     """0: a trace row every step."""
     setpoint_timeout_s: float = valves.SETPOINT_TIMEOUT_S

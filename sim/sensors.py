@@ -12,7 +12,6 @@ import numpy as np
 
 from gateway.codec import COUNTER_MODULO, Frame, GatewayDatabase, SensorStatus
 
-SENSOR_PERIOD_S = 0.010
 NOISE_STD_M = 0.03e-3
 ROD_MAX_M = 1.5
 """Largest rod extension the DBC signal carries (1500 mm): readings are clipped into 0..this."""
@@ -20,10 +19,9 @@ ROD_MAX_M = 1.5
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Sensor noise, period and the status they report."""
+    """Sensor noise and the status they report (the period is the node's, from the DBC)."""
 
     noise_std_m: float = NOISE_STD_M
-    period_s: float = SENSOR_PERIOD_S
     status: SensorStatus = SensorStatus.OK
 
 

@@ -33,7 +33,7 @@ def test_latencies_follow_the_limits():
 
     slow = cat.by_key("joystick_timeout")
     assert slow.detect_s == pytest.approx(Limits().joystick_timeout_s - cat.JOYSTICK_PERIOD_S)
-    custom = {c.key: c for c in cat.catalogue(Limits(joystick_timeout_s=0.1))}
+    custom = {c.key: c for c in cat.catalogue(Limits(joystick_timeout_periods=5))}
     assert custom["joystick_timeout"].detect_s == pytest.approx(0.1 - cat.JOYSTICK_PERIOD_S)
 
 

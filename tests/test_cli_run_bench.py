@@ -65,8 +65,8 @@ def main(capsys, *argv: str) -> tuple[int, str, str]:
     ("addresses", "joystick_sa = 300", "addresses.joystick_sa"),
     ("coordination", "max_accel_m_s2 = -1.0", "coordination.max_accel_m_s2"),
     # the values that used to load without a word
-    ("safety", "joystick_timeout_s = 60", "safety.joystick_timeout_s: 60 is outside 0.04..0.1"),
-    ("safety", "sensor_timeout_s = 60", "safety.sensor_timeout_s: 60 is outside 0.02..0.08"),
+    ("safety", "joystick_timeout_periods = 60", "safety.joystick_timeout_periods: 60 is outside 2..5"),
+    ("safety", "sensor_timeout_periods = 60", "safety.sensor_timeout_periods: 60 is outside 2..8"),
     ("estimator", "nis_gate = 1e12", "estimator.nis_gate: 1e+12 is outside 6.63..30"),
     ("coordination", "singularity_slow_condition = 50", "coordination.singularity_slow_condition: 50 is outside 1..10"),
 ])

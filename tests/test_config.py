@@ -9,12 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from gateway.config import GatewayConfig, load_config, parse_config
+from gateway.config import NOT_SETTINGS, GatewayConfig, load_config, parse_config
 from gateway.errors import ConfigError
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "gateway.example.toml"
-DERIVED = {"estimator": {"timeout_s"}}
-"""Fields a file cannot set: the estimator's timeout is safety.sensor_timeout_s."""
+DERIVED = {section: {k for (sec, k) in NOT_SETTINGS if sec == section} for section, _ in NOT_SETTINGS}
+"""Fields a file cannot set: the estimator's timeout is the sensor timeout, the periods are the DBC's."""
 
 
 def test_defaults_match_the_brief():
@@ -71,14 +71,17 @@ def test_example_mentions_machine_file():
     ("[coordination]\ndeadband = 0.6\n", "coordination.deadband", "0..0.5"),
     ("[estimator]\nmax_consecutive_rejections = 2.5\n", "estimator.max_consecutive_rejections", "integer"),
     ("[estimator]\nmax_consecutive_rejections = 0\n", "estimator.max_consecutive_rejections", "positive"),
-    ("[safety]\njoystick_timeout_s = 0\n", "safety.joystick_timeout_s", "positive"),
+    ("[safety]\njoystick_timeout_periods = 0\n", "safety.joystick_timeout_periods", "positive"),
+    # timeouts are missed periods; the periods are the DBC's
+    ("[safety]\njoystick_timeout_s = 0.06\n", "safety.joystick_timeout_s", "safety.joystick_timeout_periods"),
+    ("[safety]\nsensor_period_s = 0.02\n", "safety.sensor_period_s", "GenMsgCycleTime"),
+    ("[loop]\ndm1_period_s = 0.5\n", "loop.dm1_period_s", "GenMsgCycleTime of DM1"),
     # hard bounds: the issue's values, each refused with its range
-    ("[safety]\njoystick_timeout_s = 60\n", "safety.joystick_timeout_s",
-     "60 is outside 0.04..0.1 (2..5 periods of BJM1, 20 ms)"),
-    ("[safety]\nsensor_timeout_s = 60\n", "safety.sensor_timeout_s", "outside 0.02..0.08 (2..8 periods of"),
-    ("[safety]\nsensor_timeout_s = 0.015\n", "safety.sensor_timeout_s", "outside 0.02..0.08"),
+    ("[safety]\njoystick_timeout_periods = 60\n", "safety.joystick_timeout_periods", "60 is outside 2..5"),
+    ("[safety]\nsensor_timeout_periods = 60\n", "safety.sensor_timeout_periods", "outside 2..8"),
+    ("[safety]\nsensor_timeout_periods = 1.5\n", "safety.sensor_timeout_periods", "outside 2..8"),
     ("[estimator]\nnis_gate = 1e12\n", "estimator.nis_gate", "1e+12 is outside 6.63..30"),
-    ("[estimator]\ntimeout_s = 0.05\n", "estimator.timeout_s", "safety.sensor_timeout_s"),
+    ("[estimator]\ntimeout_s = 0.05\n", "estimator.timeout_s", "safety.sensor_timeout_periods"),
     ("[estimator]\nmax_rejections_in_window = 9\nwindow_frames = 8\n", "estimator",
      "max_rejections_in_window <= window_frames"),
     ("[coordination]\nspeed_standard_m_s = 2.0\n", "coordination.speed_standard_m_s", "0.01..0.67"),
@@ -90,7 +93,6 @@ def test_example_mentions_machine_file():
     ("[buttons]\nenable = 13\n", "buttons.enable", "1..12"),
     ("[buttons]\nenable = 2\n", "buttons", "own button"),
     ("[loop]\ncycle_s = 0.5\n", "loop.cycle_s", "0.001..0.1"),
-    ("[loop]\nstatus_period_s = 0.001\n", "loop.status_period_s", "at least the cycle"),
     ("speed_mode = 'turbo'\n", "speed_mode", "standard, diverter"),
     ("bus = 3\n", "bus", "table"),
     ("machine_file = 3\n", "machine_file", "path"),
@@ -104,8 +106,8 @@ def test_bad_fields_name_file_and_field(text, field, words):
 
 
 def test_the_estimators_timeout_is_the_sensor_timeout():
-    cfg = parse_config({"safety": {"sensor_timeout_s": 0.07}}, "gw.toml")
-    assert cfg.estimator.timeout_s == cfg.safety.sensor_timeout_s == 0.07
+    cfg = parse_config({"safety": {"sensor_timeout_periods": 7}}, "gw.toml")
+    assert cfg.estimator.timeout_s == cfg.safety.sensor_timeout_s == pytest.approx(0.07)
 
 
 def test_singularity_slow_down_must_begin_below_the_machines_limit(machine):

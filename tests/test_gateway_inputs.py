@@ -161,11 +161,11 @@ def test_a_config_built_in_code_outside_its_bounds_never_moves(machine):
     from gateway.config import GatewayConfig
 
     cfg = GatewayConfig()
-    bad = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, joystick_timeout_s=60.0))
+    bad = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, joystick_timeout_periods=3000))
     rig = Rig(machine, config=bad)
     rig.run(1.0, NEUTRAL)
     rig.run(1.0, ENABLED)
     rig.run(2.0, PUSH)
     assert Fault.CONFIG in rig.last.report.active_faults and rig.state == State.FAULT
     assert all(valve_spools(rig.db, c.sent) == (0, 0, 0) for c in rig.history)
-    assert "safety.joystick_timeout_s: 60 is outside 0.04..0.1" in str(rig.core.config_problem)
+    assert "safety.joystick_timeout_periods: 3000 is outside 2..5" in str(rig.core.config_problem)

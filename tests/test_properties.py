@@ -533,7 +533,7 @@ j_in = st.builds(JoystickInput, age_s=st.sampled_from(AGES), error=st.sampled_fr
 ev_in = st.builds(IntegrityEvent, source=st.sampled_from(list(Source)),
                   kind=st.sampled_from([EventKind.GOOD] * 4 + list(EventKind)[1:]))
 limits_st = st.builds(
-    Limits, joystick_timeout_s=st.sampled_from([0.02, 0.06, 0.1]), sensor_timeout_s=st.sampled_from([0.03, 0.05]),
+    Limits, joystick_timeout_periods=st.sampled_from([1, 3, 5]), sensor_timeout_periods=st.sampled_from([3, 5]),
     startup_timeout_s=st.sampled_from([0.05, 2.0]), integrity_count_up=st.integers(1, 3),
     integrity_count_down=st.integers(1, 3), integrity_fault_threshold=st.integers(1, 6),
     integrity_count_max=st.integers(1, 8), occurrence_count_max=st.sampled_from([1, 3, 126]))

@@ -132,7 +132,7 @@ def test_fault_doc_is_up_to_date():
 
 def test_fault_table_reflects_limits():
     assert "age > 60 ms" in fault_table_markdown()
-    assert "age > 80 ms" in fault_table_markdown(Limits(joystick_timeout_s=0.080))
+    assert "age > 80 ms" in fault_table_markdown(Limits(joystick_timeout_periods=4))
 
 
 # --- start-up -------------------------------------------------------------------------
@@ -277,7 +277,7 @@ def test_invalid_limits_raise_config_fault():
     assert limits_valid(Limits())
     bad = Limits(integrity_fault_threshold=6, integrity_count_max=5)
     assert not limits_valid(bad)
-    assert not limits_valid(Limits(sensor_timeout_s=math.nan))
+    assert not limits_valid(Limits(sensor_timeout_periods=math.nan))
     s, d = step(SupervisorState(), cyc(0.0), bad)
     assert d.state == State.FAULT and d.active_faults == {Fault.CONFIG}
 

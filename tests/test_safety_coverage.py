@@ -26,8 +26,9 @@ from gateway.safety import (
     (dict(occurrence_count_max=1), True),
     (dict(occurrence_count_max=0), False),
     (dict(occurrence_count_max=127), False),
-    (dict(joystick_timeout_s=math.inf), False),
-    (dict(sensor_timeout_s=-0.05), False),
+    (dict(joystick_timeout_periods=math.inf), False),
+    (dict(sensor_timeout_periods=-5), False),
+    (dict(sensor_period_s=0.0), False),
     (dict(startup_timeout_s=0.0), False),
     (dict(startup_timeout_s=1e-9), True),
 ])
@@ -38,7 +39,7 @@ def test_limits_valid_boundaries(kw, valid):
 
 def test_supervisor_class_uses_its_own_limits():
     from gateway.safety import Supervisor
-    lim = Limits(joystick_timeout_s=0.2)
+    lim = Limits(joystick_timeout_periods=10)
     sup, s = Supervisor(lim), SupervisorState()
     for k in range(3):
         c = CycleInputs(k * 0.01, JoystickInput(age_s=0.1), (SensorInput(0.0),) * 3)

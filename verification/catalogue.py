@@ -19,13 +19,15 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 from gateway import safety
+from gateway.actuators import SENSOR_MESSAGES
+from gateway.bounds import period_s
 from sim.faults import FaultSpec, parse_fault
 
 MATRIX, VCAN, SOAK = "matrix", "vcan", "soak"
 HARNESSES = (MATRIX, VCAN, SOAK)
 SPECIALS = ("flood", "let_go", "startup", "kill", "config")
-SENSOR_PERIOD_S = 0.010
-JOYSTICK_PERIOD_S = 0.020
+SENSOR_PERIOD_S = period_s(SENSOR_MESSAGES[0])
+JOYSTICK_PERIOD_S = period_s("BJM1")
 
 
 @dataclass(frozen=True)
@@ -148,7 +150,7 @@ def catalogue(limits: safety.Limits | None = None) -> tuple[FaultCase, ...]:
         FaultCase("gateway_killed", "gateway process killed", "kill",
                   detect="valve controller's own setpoint timeout 100 ms", detect_s=None, harnesses=frozenset({M})),
         FaultCase("bad_config", "config file with a bad field", "config",
-                  how="`gateway run --config bad.toml` (safety.sensor_timeout_s = -1)", detect="refused at start",
+                  how="`gateway run --config bad.toml` (safety.sensor_timeout_periods = -1)", detect="refused at start",
                   detect_s=None, harnesses=frozenset({M})),
         # the soak's further variants (its schedule draws window and time)
         FaultCase("sensors_timeout", "all three sensors silent", "drop", "sensors", {},

@@ -329,7 +329,7 @@ def run_bad_config_virtual() -> Recorded:
     return rec
 
 
-BAD_CONFIG = "[safety]\nsensor_timeout_s = -1\n"
+BAD_CONFIG = "[safety]\nsensor_timeout_periods = -1\n"
 
 
 # ---- measuring ----------------------------------------------------------------------------------------------
@@ -429,7 +429,7 @@ def measure(case: Case, rec: Recorded) -> Row:
     """The row of the table from the recorded frames."""
     if case.special == "config":
         sent = len(rec.frames)
-        named = "safety.sensor_timeout_s" in rec.stderr
+        named = "safety.sensor_timeout_periods" in rec.stderr
         line = rec.stderr.strip().splitlines()[-1] if rec.stderr.strip() else ""
         return Row(case.key, case.fault, case.how, None, None, sent, [], [],
                    f"refused at start: exit {rec.exit_code}, {sent} frames sent; stderr: `{line}`",

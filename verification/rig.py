@@ -107,14 +107,18 @@ class Lockstep:
         else:
             received, self._to_sim = self._to_sim, []
         out = self.node.step(self.t, [(i, d) for i, d, _ in received])
-        if self.sim_bus is not None:
-            send(self.sim_bus, out)
-        else:
-            sent = _bus_frames(out)
-            self._to_gw.extend(sent)
-            if self._seen is not None:
-                self._seen.extend(sent)
+        self._deliver(self.sim_bus, out, self._to_gw)
         return received, out
+
+    def _deliver(self, bus: can.BusABC | None, frames: list[Frame], direct: list[BusFrame]) -> None:
+        """Send on the bus, or hand over directly (and to the observer, when there is one)."""
+        if bus is not None:
+            send(bus, frames)
+            return
+        sent = _bus_frames(frames)
+        direct.extend(sent)
+        if self._seen is not None:
+            self._seen.extend(sent)
 
     def gateway(self, extra: Iterable[BusFrame] = ()) -> tuple[list[BusFrame], list[Frame]]:
         """One gateway cycle with what reached it (tampered, then extra appended); send its frames."""
@@ -123,13 +127,7 @@ class Lockstep:
             received = list(self.tamper(self.t, received))
         received.extend(extra)
         out = self.core.step(self.t if self.gateway_clock is None else self.gateway_clock(self.t), received)
-        if self.gw_bus is not None:
-            send(self.gw_bus, out)
-        else:
-            sent = _bus_frames(out)
-            self._to_sim.extend(sent)
-            if self._seen is not None:
-                self._seen.extend(sent)
+        self._deliver(self.gw_bus, out, self._to_sim)
         if self.history is not None:
             assert self.core.report is not None
             self.history.append(Cycle(self.t, received, out, self.core.report))

@@ -347,5 +347,5 @@ def test_vcan_bad_config(vcan_channel, tmp_path):
                  f"refused at start: exit {rc}, {len(frames)} frames on vcan0; stderr: `{line}`", case.detect, None, None)
     RESULTS["bad_config"] = _row_dict(row)
     assert rc == 2
-    assert "safety.sensor_timeout_s" in err
+    assert "safety.sensor_timeout_periods" in err
     assert frames == []
