@@ -39,15 +39,21 @@ class CoordinatorConfig:
     speed_diverter_m_s: float = 0.67
     max_accel_m_s2: float = 0.6
     max_jerk_m_s3: float = 4.0
+    stop_accel_m_s2: float = 1.0
+    """Deceleration of the controlled stop when the stick is let go (a fault still goes neutral at once)."""
+    stop_jerk_m_s3: float = 8.0
     brake_accel_m_s2: float = 0.35
     approach_time_constant_s: float = 0.12
     reach_stop_margin_m: float = 0.003
     stroke_stop_margin_m: float = 0.025
     rod_brake_accel_m_s2: float = 0.3
     singularity_slow_condition: float = 6.0
-    path_hold_gain_1_s: float = 2.5
-    path_hold_integral_1_s2: float = 3.0
+    path_hold_gain_1_s: float = 8.0
+    path_hold_integral_1_s2: float = 20.0
     path_hold_max_m_s: float = 0.12
+    path_relatch_rad: float = 0.05
+    """A stick direction this far from the held line starts a new line from where the CGD is; closer, the
+    command is kept on the held line (a hand's wobble does not bend the path)."""
     attitude_gain_1_s: float = 3.0
     attitude_deadband_rad: float = 0.003
     attitude_max_rad_s: float = 0.3
@@ -62,6 +68,9 @@ BOUNDS: Mapping[str, Bound] = {
     "speed_diverter_m_s": Bound(0.01, 0.67, "at most Table 1's diverter speed"),
     "max_accel_m_s2": Bound(0.05, 2.0, "the CGD's acceleration: more swings the felling head"),
     "max_jerk_m_s3": Bound(0.5, 20.0, "the CGD's jerk"),
+    "stop_accel_m_s2": Bound(0.2, 2.0, "the controlled stop's deceleration: at least a stop within ~1.5 s from "
+                                       "the diverter's speed, at most what swings the felling head"),
+    "stop_jerk_m_s3": Bound(1.0, 30.0, "the controlled stop's jerk"),
     "brake_accel_m_s2": Bound(0.05, 2.0, "the deceleration planned toward a reach limit"),
     "approach_time_constant_s": Bound(0.02, 1.0, "a few cycles .. a second"),
     "reach_stop_margin_m": Bound(0.0, 0.1, "stop inside the reach limits, never beyond"),
@@ -72,6 +81,7 @@ BOUNDS: Mapping[str, Bound] = {
     "path_hold_gain_1_s": Bound(0.0, 10.0, "more than 10 /s oscillates against the 60 ms valve lag"),
     "path_hold_integral_1_s2": Bound(0.0, 20.0, "the path hold's integral gain"),
     "path_hold_max_m_s": Bound(0.0, 0.3, "a correction, not a motion of its own"),
+    "path_relatch_rad": Bound(0.005, 0.3, "between a hand's wobble and a deliberate change of direction"),
     "attitude_gain_1_s": Bound(0.0, 10.0, "the attitude correction's gain"),
     "attitude_deadband_rad": Bound(0.0, 0.05, "under 3°"),
     "attitude_max_rad_s": Bound(0.0, 1.0, "the stand's correction rate"),
@@ -107,6 +117,20 @@ def pose_from_rods(machine: Machine, extension_m: tuple[float, float, float],
 
 
 @dataclass(frozen=True)
+class Line:
+    """A straight CGD path: through (x0_m, y0_m) with unit direction (ux, uy), any direction in the plane."""
+
+    x0_m: float
+    y0_m: float
+    ux: float
+    uy: float
+
+    def offset_m(self, x_m: float, y_m: float) -> float:
+        """Signed distance of (x, y) from the line, positive to the left of its direction."""
+        return (y_m - self.y0_m) * self.ux - (x_m - self.x0_m) * self.uy
+
+
+@dataclass(frozen=True)
 class CoordinatorState:
     """What the coordinator carries from one cycle to the next (reset whenever motion is not allowed)."""
 
@@ -114,7 +138,8 @@ class CoordinatorState:
     vy_m_s: float = 0.0
     ax_m_s2: float = 0.0
     ay_m_s2: float = 0.0
-    line_y_m: float | None = None
+    line: Line | None = None
+    """The line the CGD is held on while it moves (None at rest: the next motion starts a new one)."""
     line_integral_m_s: float = 0.0
     attitude_ref_rad: float | None = None
     rods_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -160,17 +185,42 @@ def stop_speed(distance_m: float, brake_m_s2: float, time_constant_s: float) -> 
     return min(math.sqrt(2.0 * brake_m_s2 * distance_m), distance_m / time_constant_s)
 
 
-def _rate_limit(v: float, a: float, target: float, dt: float, amax: float, jmax: float) -> tuple[float, float]:
-    """Move v toward target with |a| <= amax and |da/dt| <= jmax, easing in so the target is met without overshoot."""
-    err = target - v
-    want = math.copysign(min(amax, math.sqrt(2.0 * jmax * abs(err))), err) if err else 0.0
-    if abs(err) < 1e-12:
-        want = 0.0
-    a_new = a + max(-jmax * dt, min(jmax * dt, want - a))
-    v_new = v + 0.5 * (a + a_new) * dt
-    if (target - v_new) * err < 0.0:
-        v_new, a_new = target, 0.0
-    return v_new, a_new
+def shape_stick(x_axis: float, y_axis: float, deadband: float, expo: float) -> tuple[float, float]:
+    """The stick as a vector: deadband and expo on its deflection's magnitude, its direction kept.
+
+    Returns (forward, up) in the unit disc: forward (toward the tree, +x) from the Y axis, up (+y) from the X
+    axis, so a diagonal stick asks for motion in the stick's own direction.
+    """
+    r = math.hypot(y_axis, x_axis)
+    m = shape_axis(min(r, 1.0), deadband, expo)
+    if m == 0.0:
+        return 0.0, 0.0
+    return m * y_axis / r, m * x_axis / r
+
+
+def rate_limit_vector(v: tuple[float, float], a: tuple[float, float], target: tuple[float, float], dt: float,
+                      amax: float, jmax: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Move the velocity vector v toward target with |a| <= amax and |da/dt| <= jmax, easing in without overshoot.
+
+    One limit on the vector, not one per axis: from rest the acceleration, and so the velocity, points along
+    target - v, which is the stick's direction.
+    """
+    ex, ey = target[0] - v[0], target[1] - v[1]
+    e = math.hypot(ex, ey)
+    if e < 1e-12:
+        wax = way = 0.0
+    else:
+        k = min(amax, math.sqrt(2.0 * jmax * e)) / e
+        wax, way = k * ex, k * ey
+    dax, day = wax - a[0], way - a[1]
+    d, lim = math.hypot(dax, day), jmax * dt
+    if d > lim:
+        dax, day = dax * lim / d, day * lim / d
+    nax, nay = a[0] + dax, a[1] + day
+    nvx, nvy = v[0] + 0.5 * (a[0] + nax) * dt, v[1] + 0.5 * (a[1] + nay) * dt
+    if (target[0] - nvx) * ex + (target[1] - nvy) * ey <= 0.0:
+        return target, (0.0, 0.0)
+    return (nvx, nvy), (nax, nay)
 
 
 @dataclass(frozen=True)
@@ -196,18 +246,44 @@ class Coordinator:
         """Pump flow available to the three sections in the active speed mode."""
         return self.machine.hydraulics.pump_capacity_l_min(diverter)
 
-    def reach_cap(self, pose: Pose, vx: float, vy: float) -> tuple[float, float]:
-        """Largest velocity components toward the reach limits that still stop at them (direction-aware)."""
+    def _workspace(self, pose: Pose) -> tuple[tuple[str, float, float, float], ...]:
+        """The workspace's limits at the measured pose: (cap name, outward normal x, y, room to the limit)."""
+        appr, margin = self.machine.approach, self.config.reach_stop_margin_m
+        return (("reach", 1.0, 0.0, appr.max_reach_m - margin - pose.x_m),
+                ("reach", -1.0, 0.0, pose.x_m - appr.min_reach_m - margin),
+                ("height", 0.0, 1.0, appr.max_height_m - margin - pose.y_m),
+                ("height", 0.0, -1.0, pose.y_m - appr.min_height_m - margin))
+
+    def _stop_speed(self, room_m: float) -> float:
         cfg = self.config
-        appr = self.machine.approach
-        vx_cap = abs(vx)
-        if vx > 0.0:
-            vx_cap = min(vx, stop_speed(appr.max_reach_m - cfg.reach_stop_margin_m - pose.x_m,
-                                        cfg.brake_accel_m_s2, cfg.approach_time_constant_s))
-        elif vx < 0.0:
-            vx_cap = min(-vx, stop_speed(pose.x_m - appr.min_reach_m - cfg.reach_stop_margin_m,
-                                         cfg.brake_accel_m_s2, cfg.approach_time_constant_s))
-        return vx_cap, abs(vy)
+        return stop_speed(room_m, cfg.brake_accel_m_s2, cfg.approach_time_constant_s)
+
+    def workspace_slide(self, pose: Pose, vx: float, vy: float) -> tuple[float, float, dict[str, float]]:
+        """The CGD velocity with each component into a workspace limit cut to what still stops at it.
+
+        Direction-aware: motion away from a limit is never cut, motion along it (sliding) keeps its tangential
+        part. Returns (vx, vy, {cap name: remaining share of the speed toward that limit}).
+        """
+        caps: dict[str, float] = {}
+        for name, nx, ny, room in self._workspace(pose):
+            toward = vx * nx + vy * ny
+            if toward <= 0.0:
+                continue
+            allowed = self._stop_speed(room)
+            if toward > allowed:
+                vx, vy = vx - (toward - allowed) * nx, vy - (toward - allowed) * ny
+                caps[name] = min(caps.get(name, 1.0), allowed / toward)
+        return vx, vy, caps
+
+    def workspace_factor(self, pose: Pose, vx: float, vy: float) -> tuple[float, str | None]:
+        """One factor on the whole CGD velocity that keeps it able to stop at every workspace limit (manual
+        mode, where the levers' proportions are the operator's); the limit that set it."""
+        factor, which = 1.0, None
+        for name, nx, ny, room in self._workspace(pose):
+            toward = vx * nx + vy * ny
+            if toward > 0.0 and self._stop_speed(room) < factor * toward:
+                factor, which = self._stop_speed(room) / toward, name
+        return factor, which
 
     def stroke_cap(self, pose: Pose, rod_velocity: tuple[float, ...]) -> float:
         """Common factor that keeps every rod able to stop before its end stop (direction-aware)."""
@@ -246,61 +322,91 @@ class Coordinator:
             return 0.0
         return (hi - condition) / (hi - lo)
 
-    def _path_hold(self, state: CoordinatorState, pose: Pose, want_vx: float, want_vy: float,
-                   dt_s: float) -> tuple[float | None, float, float]:
-        """PI correction back toward the line latched when a straight horizontal approach began.
+    def _hold_line(self, state: CoordinatorState, pose: Pose, want: tuple[float, float],
+                   moving: tuple[float, float]) -> tuple[Line, tuple[float, float]]:
+        """The line to hold this cycle and the wanted velocity on it.
 
-        Latched while the operator asks for horizontal motion only; released by any vertical command. The
-        integral removes the steady offset a valve's deadband or gain error would leave; it is clamped with
-        the output (anti-windup).
+        A motion from rest starts a line from where the CGD is, along the stick; a stick within path_relatch_rad
+        of the held line is kept on it; a larger turn starts a new line from the CGD's position. While stopping
+        (stick let go) the line is kept.
+        """
+        wx, wy = want
+        speed = math.hypot(wx, wy)
+        line = state.line
+        if speed == 0.0:
+            if line is None:
+                m = math.hypot(*moving)
+                line = Line(pose.x_m, pose.y_m, moving[0] / m, moving[1] / m)
+            return line, want
+        ux, uy = wx / speed, wy / speed
+        if line is None or ux * line.ux + uy * line.uy < math.cos(self.config.path_relatch_rad):
+            return Line(pose.x_m, pose.y_m, ux, uy), want
+        along = wx * line.ux + wy * line.uy
+        return line, (along * line.ux, along * line.uy)
+
+    def _path_hold(self, state: CoordinatorState, line: Line, pose: Pose, dt_s: float) -> tuple[float, float]:
+        """PI correction back onto the held line, perpendicular to it: (integral, correction speed m/s).
+
+        The integral removes the steady offset a valve's deadband or gain error would leave; it is clamped with
+        the output (anti-windup) and starts at 0 on every new line.
         """
         cfg = self.config
-        if want_vy != 0.0 or want_vx == 0.0:
-            return None, 0.0, 0.0
-        line_y = pose.y_m if state.line_y_m is None else state.line_y_m
-        err = line_y - pose.y_m
+        err = -line.offset_m(pose.x_m, pose.y_m)
         lim = cfg.path_hold_max_m_s
-        integral = max(-lim, min(lim, state.line_integral_m_s + cfg.path_hold_integral_1_s2 * err * dt_s))
-        hold = max(-lim, min(lim, cfg.path_hold_gain_1_s * err + integral))
-        return line_y, integral, hold
+        integral = state.line_integral_m_s if line is state.line else 0.0
+        integral = max(-lim, min(lim, integral + cfg.path_hold_integral_1_s2 * err * dt_s))
+        return integral, max(-lim, min(lim, cfg.path_hold_gain_1_s * err + integral))
 
     def coordinated(self, state: CoordinatorState, pose: Pose, command: Command, dt_s: float,
                     diverter: bool) -> tuple[CoordinatorState, Output]:
-        """One cycle of coordinated (CGD) control.
+        """One cycle of coordinated (CGD) control: the stages of the module's pipeline, in order.
 
-        A joystick back at neutral stops at once (valves centred, as when a lever is let go): the acceleration and
-        jerk limits shape every motion the operator asks for, never the stop. The kinematic layer runs once, at
-        the measured pose for the operator's wanted velocity (steady phase):
-        that prediction sets the acceleration cap and every unfavourable-mode flag the cab sees. The command
-        itself only needs rod velocities, from the link rates through the lever arms.
+        The stick is a vector (its direction is the path's from the first cycle); one acceleration and jerk
+        limit acts on the CGD velocity vector; the path hold keeps the CGD on the line it started along; the
+        workspace limits act on the measured pose in every direction. Letting the stick go is a controlled
+        stop along the line within stop_accel/stop_jerk (a fault is not: the core sends neutral at once).
+        The kinematic layer runs once, at the measured pose for the wanted velocity (steady phase): that
+        prediction sets the acceleration cap and every unfavourable-mode flag the cab sees.
         """
         cfg = self.config
         vmax = self.max_speed_m_s(diverter)
-        want_vx = shape_axis(command.y, cfg.deadband, cfg.expo) * vmax
-        want_vy = shape_axis(command.x, cfg.deadband, cfg.expo) * vmax
-        if want_vx == 0.0 and want_vy == 0.0:
+        fwd, up = shape_stick(command.x, command.y, cfg.deadband, cfg.expo)
+        v0, a0 = (state.vx_m_s, state.vy_m_s), (state.ax_m_s2, state.ay_m_s2)
+        stopping = fwd == 0.0 and up == 0.0
+        if stopping and v0 == (0.0, 0.0):
             return replace(reset(state), attitude_ref_rad=state.attitude_ref_rad), Output(
                 NEUTRAL, NEUTRAL, (0.0, 0.0), 1.0)
-        steady = _steady_eval(self.machine, pose, want_vx, want_vy, self.pump_capacity_l_min(diverter))
-        caps = {
-            "accel": self.accel_cap(steady) if (want_vx or want_vy) else 1.0,
-            "singularity": self.singularity_cap(float(steady.condition)),
-        }
-        factor = min(caps.values())
-        tvx, tvy = want_vx * factor, want_vy * factor
-        vx, ax = _rate_limit(state.vx_m_s, state.ax_m_s2, tvx, dt_s, cfg.max_accel_m_s2, cfg.max_jerk_m_s3)
-        vy, ay = _rate_limit(state.vy_m_s, state.ay_m_s2, tvy, dt_s, cfg.max_accel_m_s2, cfg.max_jerk_m_s3)
-        cap_x, _ = self.reach_cap(pose, vx, vy)
-        if abs(vx) > cap_x:
-            caps["reach"] = cap_x / abs(vx)
-            vx = math.copysign(cap_x, vx)
-            ax = 0.0
-        line_y, integral, hold = self._path_hold(state, pose, want_vx, want_vy, dt_s)
+        line, (want_vx, want_vy) = self._hold_line(state, pose, (fwd * vmax, up * vmax), v0)
+        caps: dict[str, float] = {}
+        if stopping:
+            target, amax, jmax = (0.0, 0.0), cfg.stop_accel_m_s2, cfg.stop_jerk_m_s3
+            steady = _steady_eval(self.machine, pose, v0[0], v0[1], self.pump_capacity_l_min(diverter))
+        else:
+            steady = _steady_eval(self.machine, pose, want_vx, want_vy, self.pump_capacity_l_min(diverter))
+            caps["accel"] = self.accel_cap(steady)
+            caps["singularity"] = self.singularity_cap(float(steady.condition))
+            factor = min(caps.values())
+            target, amax, jmax = (want_vx * factor, want_vy * factor), cfg.max_accel_m_s2, cfg.max_jerk_m_s3
+        (vx, vy), (ax, ay) = rate_limit_vector(v0, a0, target, dt_s, amax, jmax)
+        if stopping and (vx, vy) == (0.0, 0.0):
+            return replace(reset(state), attitude_ref_rad=state.attitude_ref_rad), Output(
+                NEUTRAL, NEUTRAL, (0.0, 0.0), 1.0)
+        svx, svy, slid = self.workspace_slide(pose, vx, vy)
+        if slid:
+            caps.update(slid)
+            turned = svx * line.ux + svy * line.uy < math.cos(cfg.path_relatch_rad) * math.hypot(svx, svy)
+            if turned:
+                line = Line(pose.x_m, pose.y_m, line.ux, line.uy)
+            vx, vy, ax, ay = svx, svy, 0.0, 0.0
+        integral, hold = self._path_hold(state, line, pose, dt_s)
+        cvx, cvy, slid_hold = self.workspace_slide(pose, vx - hold * line.uy, vy + hold * line.ux)
+        for name, share in slid_hold.items():
+            caps[name] = min(caps.get(name, 1.0), share)
         att_ref = pose.cgd_rad if state.attitude_ref_rad is None else state.attitude_ref_rad
         att_err = att_ref - pose.cgd_rad
         att_err = 0.0 if abs(att_err) < cfg.attitude_deadband_rad else att_err
         att_rate = max(-cfg.attitude_max_rad_s, min(cfg.attitude_max_rad_s, cfg.attitude_gain_1_s * att_err))
-        rates = link_rates(self.machine, pose.theta1, pose.theta2, vx, vy + hold)
+        rates = link_rates(self.machine, pose.theta1, pose.theta2, cvx, cvy)
         rods = tuple(float(v) for v in rod_velocities_m_s(self.machine, pose.theta1, pose.theta2, rates.omega1,
                                                           rates.omega2, pose.cgd_rad, att_rate))
         stroke = self.stroke_cap(pose, rods)
@@ -310,9 +416,9 @@ class Coordinator:
         spools, rods, pump_scale = self._to_spools(rods, diverter)
         flags = int(steady.flags.bits())
         scale = stroke * pump_scale
-        new_state = CoordinatorState(vx * scale, vy * scale, ax, ay, line_y, integral, att_ref)
+        new_state = CoordinatorState(vx * scale, vy * scale, ax, ay, line, integral, att_ref)
         cap_total = min([1.0] + list(caps.values())) * pump_scale
-        return new_state, Output(spools, rods, (vx * scale, (vy + hold) * scale), cap_total, caps, pump_scale,
+        return new_state, Output(spools, rods, (cvx * scale, cvy * scale), cap_total, caps, pump_scale,
                                  flags, modes.recommendation(flags))
 
     def manual(self, state: CoordinatorState, pose: Pose, command: Command, dt_s: float,
@@ -334,11 +440,9 @@ class Coordinator:
                      for prev, w in zip(state.rods_m_s, wanted))
         caps: dict[str, float] = {}
         vx, vy = cgd_velocity_from_rods(self.machine, pose.theta1, pose.theta2, rods, pose.cgd_rad)
-        cap_x, _ = self.reach_cap(pose, vx, vy)
-        factor = 1.0
-        if abs(vx) > cap_x:
-            factor = cap_x / abs(vx)
-            caps["reach"] = factor
+        factor, limit = self.workspace_factor(pose, vx, vy)
+        if limit is not None:
+            caps[limit] = factor
         stroke = self.stroke_cap(pose, rods)
         if stroke < 1.0:
             caps["stroke"] = stroke
@@ -380,9 +484,9 @@ def _steady_eval(machine: Machine, pose: Pose, vx: float, vy: float,
 
 def reset(state: CoordinatorState) -> CoordinatorState:
     """The state after motion stopped: no velocity, no latched line or attitude."""
-    return replace(state, vx_m_s=0.0, vy_m_s=0.0, ax_m_s2=0.0, ay_m_s2=0.0, line_y_m=None, line_integral_m_s=0.0,
+    return replace(state, vx_m_s=0.0, vy_m_s=0.0, ax_m_s2=0.0, ay_m_s2=0.0, line=None, line_integral_m_s=0.0,
                    attitude_ref_rad=None, rods_m_s=(0.0, 0.0, 0.0))
 
 
-__all__ = ["Command", "Coordinator", "CoordinatorConfig", "CoordinatorState", "NEUTRAL", "Output", "Pose",
-           "pose_from_rods", "reset", "shape_axis", "stop_speed"]
+__all__ = ["Command", "Coordinator", "CoordinatorConfig", "CoordinatorState", "Line", "NEUTRAL", "Output", "Pose",
+           "pose_from_rods", "rate_limit_vector", "reset", "shape_axis", "shape_stick", "stop_speed"]

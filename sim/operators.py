@@ -343,6 +343,163 @@ class ManualLeverOperator:
         return arm, boom, stand, burst
 
 
+@dataclass(frozen=True)
+class Leg:
+    """One straight leg of a job: to (x_m, y_m), then dwell_s at rest (enable held) before the next leg."""
+
+    x_m: float
+    y_m: float
+    dwell_s: float = 0.5
+    deflection: float = 1.0
+
+
+@dataclass(frozen=True)
+class LegsOperator:
+    """A job made of straight legs, coordinated (the stick points along each leg) or manual (two levers).
+
+    Coordinated: at each leg's start the stick is set along the line from where the CGD is to the leg's end
+    and held there; it is let go when the remaining distance is what the controlled stop needs at the speed
+    seen, then the operator waits until the CGD is at rest and dwells. Manual (the baseline): the gateway is
+    switched to manual first; a person re-aims the boom and arm levers at the leg's end from the pose they
+    saw reaction_s ago, in lever steps of lever_step, and corrects the attitude with the stand buttons.
+    Phases: neutral, [mode, mode_release,] enable, then legK, stopK, dwellK per leg (K from 1), release, done.
+    """
+
+    legs: tuple[Leg, ...]
+    machine: Machine | None = None
+    manual: bool = False
+    stop_accel_m_s2: float = 1.0
+    stop_jerk_m_s3: float = 8.0
+    release_lead_s: float = 0.05
+    """Let go this much earlier than the stop needs: the valves' flow lag (an operator learns it)."""
+    neutral_s: float = 0.3
+    press_s: float = 0.15
+    mode_confirm_s: float = 0.4
+    mode_tries: int = 3
+    enable_settle_s: float = 0.2
+    release_s: float = 0.3
+    stop_distance_m: float = 0.002
+    stop_window_s: float = 0.3
+    arrive_tol_m: float = 0.01
+    manual_arrive_tol_m: float = 0.03
+    """A person with levers calls a leg done within this of its end (as seen, reaction_s late)."""
+    leg_timeout_s: float = 40.0
+    reaction_s: float = 0.3
+    lever_step: float = 0.1
+    lever_rate_per_s: float = 4.0
+    slow_zone_m: float = 0.3
+    attitude_tol_rad: float = math.radians(8.0)
+    attitude_settle_rad: float = math.radians(2.0)
+    buttons: ButtonConfig = ButtonConfig()
+
+    def start(self) -> OperatorState:
+        return OperatorState("neutral", (("neutral", 0.0),),
+                             extra={"history": (), "lever": (0.0, 0.0), "stand": 0, "tries": 0, "leg": 0})
+
+    def _stop_distance_m(self, speed_m_s: float) -> float:
+        """What the gateway's controlled stop needs from this speed (S-curve: v/2 (v/a + a/j))."""
+        a, j = self.stop_accel_m_s2, self.stop_jerk_m_s3
+        return 0.5 * speed_m_s * (speed_m_s / a + a / j)
+
+    def step(self, state: OperatorState, t_s: float, pose: MachinePose,
+             gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
+        dt_s = 0.0 if state.last_t_s is None else max(t_s - state.last_t_s, 0.0)
+        s = _track_stop(replace(state, last_t_s=t_s), t_s, pose, self.stop_distance_m)
+        extra = dict(s.extra)
+        history = extra["history"] + ((t_s, pose),)
+        while len(history) > 1 and history[1][0] <= t_s - max(self.reaction_s, 0.05):
+            history = history[1:]
+        extra["history"] = history
+        seen = history[0][1]
+        speed = 0.0
+        recent = next((h for h in history if h[0] >= t_s - 0.05), history[0])
+        if t_s > recent[0]:
+            speed = math.hypot(pose.cgd_x_m - recent[1].cgd_x_m, pose.cgd_y_m - recent[1].cgd_y_m) / (t_s - recent[0])
+        in_phase = t_s - s.phase_start_s + 1e-9
+        k = extra["leg"]
+        ph = s.phase
+        if ph == "neutral" and in_phase >= self.neutral_s and _ready(gateway):
+            if self.manual:
+                s = _enter(s, "mode", t_s)
+                extra["tries"] += 1
+            else:
+                s = _enter(s, "enable", t_s)
+        elif ph == "mode" and in_phase >= self.press_s:
+            s = _enter(s, "mode_release", t_s)
+        elif ph == "mode_release" and in_phase >= self.mode_confirm_s:
+            retry = gateway is not None and gateway.mode != ActiveMode.MANUAL and extra["tries"] < self.mode_tries
+            s = _enter(s, "neutral" if retry else "enable", t_s)
+        elif (ph == "enable" and in_phase >= self.enable_settle_s) or (
+                ph.startswith("dwell") and in_phase >= self.legs[k - 1].dwell_s):
+            if k == len(self.legs):
+                s = _enter(s, "release", t_s)
+            else:
+                k += 1
+                s = _enter(s, f"leg{k}", t_s)
+                leg = self.legs[k - 1]
+                dx, dy = leg.x_m - pose.cgd_x_m, leg.y_m - pose.cgd_y_m
+                d = math.hypot(dx, dy) or 1.0
+                extra.update(leg=k, start=(pose.cgd_x_m, pose.cgd_y_m), dir=(dx / d, dy / d), length=d)
+        elif ph.startswith("leg"):
+            leg = self.legs[k - 1]
+            (x0, y0), (ux, uy) = extra["start"], extra["dir"]
+            along = (pose.cgd_x_m - x0) * ux + (pose.cgd_y_m - y0) * uy
+            remaining = extra["length"] - along
+            blocked = _stopped_for(s, t_s) >= self.stop_window_s and in_phase > 1.0
+            if self.manual:
+                done = math.hypot(leg.x_m - seen.cgd_x_m, leg.y_m - seen.cgd_y_m) <= self.manual_arrive_tol_m
+            else:
+                done = remaining <= self._stop_distance_m(speed) + speed * self.release_lead_s
+            if done or blocked or in_phase >= self.leg_timeout_s:
+                s = _enter(s, f"stop{k}", t_s)
+        elif ph.startswith("stop") and _stopped_for(s, t_s) >= self.stop_window_s:
+            s = _enter(s, f"dwell{k}", t_s)
+        elif ph == "release" and in_phase >= self.release_s:
+            s = _enter(s, "done", t_s)
+
+        x_axis = y_axis = 0.0
+        stand = 0
+        if s.phase.startswith("leg"):
+            if self.manual:
+                x_axis, y_axis, stand = self._levers(seen, self.legs[k - 1], extra, dt_s)
+            else:
+                ux, uy = extra["dir"]
+                x_axis, y_axis = uy * self.legs[k - 1].deflection, ux * self.legs[k - 1].deflection
+        if self.manual:
+            extra["lever"] = (x_axis, y_axis)
+            extra["stand"] = stand
+        pressed: dict[int, int] = {}
+        if s.phase == "mode":
+            pressed[self.buttons.mode_toggle] = 1
+        if s.phase not in ("neutral", "mode", "mode_release", "done"):
+            pressed[self.buttons.enable] = 1
+        if stand:
+            pressed[self.buttons.stand_extend if stand > 0 else self.buttons.stand_retract] = 1
+        return replace(s, extra=extra), JoystickCommand(x_axis, y_axis, pressed)
+
+    def _levers(self, seen: MachinePose, leg: Leg, extra: dict[str, Any], dt_s: float) -> tuple[float, float, int]:
+        """A person's two levers toward the leg's end (arm = X, boom = Y) and the stand button."""
+        assert self.machine is not None, "a manual LegsOperator needs the machine (its lever directions)"
+        boom_j, arm_j, stand_j = cgd_per_rod(self.machine, seen)
+        ex, ey = leg.x_m - seen.cgd_x_m, leg.y_m - seen.cgd_y_m
+        dist = math.hypot(ex, ey)
+        det = boom_j[0] * arm_j[1] - boom_j[1] * arm_j[0]
+        boom = (ex * arm_j[1] - ey * arm_j[0]) / det
+        arm = (boom_j[0] * ey - boom_j[1] * ex) / det
+        big = max(abs(boom), abs(arm)) or 1.0
+        gain = leg.deflection * min(1.0, max(0.3, dist / self.slow_zone_m))
+        boom_t = round(boom / big * gain / self.lever_step) * self.lever_step
+        arm_t = round(arm / big * gain / self.lever_step) * self.lever_step
+        arm_now, boom_now = extra["lever"]
+        step_max = self.lever_rate_per_s * dt_s
+        arm_l, boom_l = _slew(arm_now, arm_t, step_max), _slew(boom_now, boom_t, step_max)
+        stand = 0
+        e_att = self.machine.cgd_attitude_rad - seen.cgd_attitude_rad
+        if abs(e_att) > self.attitude_tol_rad or (extra["stand"] != 0 and abs(e_att) > self.attitude_settle_rad):
+            stand = int(_sign(e_att * stand_j))
+        return arm_l, boom_l, stand
+
+
 class Scripted:
     """An operator together with its state, for callers that want ``command(t, pose)``."""
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Iterable
 
 from gateway.codec import GatewayDatabase
@@ -10,9 +11,53 @@ from gateway.kinematics.geometry import Machine, load_machine
 from . import machine as mach
 from .faults import FaultSpec
 from .node import NodeConfig, SimNode
-from .operators import ApproachOperator, IdleOperator, ManualLeverOperator, Operator
+from .operators import ApproachOperator, IdleOperator, Leg, LegsOperator, ManualLeverOperator, Operator
 
-SCENARIOS: tuple[str, ...] = ("approach", "approach-diverter", "manual", "idle")
+
+def jobs(machine: Machine) -> dict[str, tuple[tuple[float, float], tuple[Leg, ...]]]:
+    """The bench's jobs: where the CGD starts and the straight legs it goes through, inside the workspace.
+
+    felling: reach out at the stump height, lower, hold while the head cuts, lift, swing back toward the
+    machine, lower to the bunch. sweep: vertical lines at the minimum and the maximum reach. diagonal: lines at
+    +30, -45, +60, -15 degrees and one back. square: a 0.6 m square in the vertical plane.
+    """
+    a = machine.approach
+    lo, hi, h = a.min_reach_m, a.max_reach_m, a.height_m
+
+    def polar(p: tuple[float, float], deg: float, length: float) -> tuple[float, float]:
+        return p[0] + length * math.cos(math.radians(deg)), p[1] + length * math.sin(math.radians(deg))
+
+    diag = [(lo + 0.7, h - 0.34)]
+    for deg, length in ((30.0, 1.0), (-45.0, 0.7), (60.0, 0.9), (-15.0, 0.9), (200.0, 1.6)):
+        diag.append(polar(diag[-1], deg, length))
+    return {
+        "felling": ((lo + 0.5, h), (Leg(hi - 0.4, h), Leg(hi - 0.4, h - 0.34, dwell_s=2.0), Leg(hi - 0.4, h + 0.26),
+                                    Leg(lo + 0.8, h + 0.26), Leg(lo + 0.8, h - 0.44))),
+        "sweep": ((lo + 0.05, h), (Leg(lo + 0.05, h + 0.2), Leg(lo + 0.05, h - 0.38), Leg(hi - 0.05, h - 0.34),
+                                   Leg(hi - 0.05, h + 0.7), Leg(hi - 0.05, h))),
+        "diagonal": (diag[0], tuple(Leg(x, y) for x, y in diag[1:])),
+        "square": ((lo + 1.7, h - 0.34), (Leg(lo + 2.3, h - 0.34), Leg(lo + 2.3, h + 0.26), Leg(lo + 1.7, h + 0.26),
+                                          Leg(lo + 1.7, h - 0.34))),
+    }
+
+
+JOBS: tuple[str, ...] = ("felling", "sweep", "diagonal", "square")
+SCENARIOS: tuple[str, ...] = ("approach", "approach-diverter", "manual", "idle", *JOBS,
+                              *(f"{j}-diverter" for j in JOBS), *(f"manual-{j}" for j in JOBS))
+
+
+def job_of(scenario: str) -> str | None:
+    """The job a legs scenario runs (felling-diverter -> felling), None for the others."""
+    name = scenario.removeprefix("manual-").removesuffix("-diverter")
+    return name if name in JOBS else None
+
+
+def start_point(scenario: str, machine: Machine, start_reach_m: float | None) -> tuple[float, float]:
+    """Where the CGD is at rest when the scenario begins."""
+    job = job_of(scenario)
+    if job is not None:
+        return jobs(machine)[job][0]
+    return (machine.approach.min_reach_m if start_reach_m is None else start_reach_m), machine.approach.height_m
 
 
 def scenario_operator(scenario: str, machine: Machine, start_reach_m: float) -> Operator:
@@ -23,12 +68,15 @@ def scenario_operator(scenario: str, machine: Machine, start_reach_m: float) -> 
         return ManualLeverOperator(machine, target_x_m=machine.approach.max_reach_m)
     if scenario == "idle":
         return IdleOperator()
+    job = job_of(scenario)
+    if job is not None:
+        return LegsOperator(jobs(machine)[job][1], machine=machine, manual=scenario.startswith("manual-"))
     raise ValueError(f"scenario {scenario!r}: expected one of {', '.join(SCENARIOS)}")
 
 
 def pump_capacity_l_min(scenario: str, machine: Machine) -> float:
     """Standard pump, or pump plus diverter for the diverter scenario."""
-    return machine.hydraulics.pump_capacity_l_min(scenario == "approach-diverter")
+    return machine.hydraulics.pump_capacity_l_min(scenario.endswith("-diverter"))
 
 
 def build_node(scenario: str = "approach", *, machine: Machine | None = None, start_reach_m: float | None = None,
@@ -37,9 +85,9 @@ def build_node(scenario: str = "approach", *, machine: Machine | None = None, st
                max_substep_s: float = 0.001, fault_clock_phase: str | None = None) -> SimNode:
     """A SimNode for a scenario: CGD at start_reach_m on the approach line, at rest, the scenario's operator."""
     machine = machine or load_machine()
-    start = machine.approach.min_reach_m if start_reach_m is None else start_reach_m
+    start, height = start_point(scenario, machine, start_reach_m)
     params = mach.machine_params(machine, nominal=nominal_valves)
-    state = mach.initial_state_at(machine, start, machine.approach.height_m, params)
+    state = mach.initial_state_at(machine, start, height, params)
     config = NodeConfig(pump_capacity_l_min=pump_capacity_l_min(scenario, machine),
                         trace_period_s=trace_period_s, max_substep_s=max_substep_s,
                         fault_clock_phase=fault_clock_phase)

@@ -78,17 +78,94 @@ def test_diverter_mode_speed_is_067():
     assert outs[-1].cgd_velocity_m_s[0] == pytest.approx(0.67, abs=1e-6)
 
 
-def test_reach_cap_is_direction_aware():
+def test_workspace_limits_cut_only_the_component_toward_them():
     coord = co.Coordinator(M)
     near_max = pose_at(7.95)
     margin = coord.config.reach_stop_margin_m
-    cap_out, _ = coord.reach_cap(near_max, 0.39, 0.0)
-    assert cap_out == pytest.approx(math.sqrt(2 * 0.35 * (0.05 - margin)))
-    assert coord.reach_cap(pose_at(7.995 - margin), 0.39, 0.0)[0] == pytest.approx(0.005 / 0.12, rel=1e-6)
-    cap_back, _ = coord.reach_cap(near_max, -0.39, 0.0)
-    assert cap_back == pytest.approx(0.39)
+    vx, vy, caps = coord.workspace_slide(near_max, 0.39, 0.0)
+    assert vx == pytest.approx(math.sqrt(2 * 0.35 * (0.05 - margin))) and vy == 0.0 and "reach" in caps
+    assert coord.workspace_slide(pose_at(7.995 - margin), 0.39, 0.0)[0] == pytest.approx(0.005 / 0.12, rel=1e-6)
+    assert coord.workspace_slide(near_max, -0.39, 0.0) == (-0.39, 0.0, {})      # away: never cut
     at_max = pose_at(8.0 - margin)
-    assert coord.reach_cap(at_max, 0.39, 0.0)[0] == pytest.approx(0.0, abs=1e-9)
+    assert coord.workspace_slide(at_max, 0.39, 0.0)[0] == pytest.approx(0.0, abs=1e-9)
+    vx, vy, _ = coord.workspace_slide(at_max, 0.2, 0.3)                          # sliding along the limit
+    assert vx == pytest.approx(0.0, abs=1e-9) and vy == pytest.approx(0.3)
+    low = pose_at(5.0, M.approach.min_height_m + margin + 0.01)
+    vx, vy, caps = coord.workspace_slide(low, 0.1, -0.39)
+    assert vx == pytest.approx(0.1) and -0.39 < vy < 0.0 and "height" in caps
+
+
+def test_a_vertical_stick_at_minimum_reach_never_crosses_it():
+    """The issue's case: straight down from 3.81 m; the measured pose is held inside min reach."""
+    coord = co.Coordinator(M)
+    margin = coord.config.reach_stop_margin_m
+    for x in (3.81, M.approach.min_reach_m + margin, M.approach.min_reach_m + margin - 0.002):
+        _, outs = run(coord, pose_at(x, -0.7), co.Command(-1.0, 0.0), 120)
+        vx, vy = outs[-1].cgd_velocity_m_s
+        assert vy < -0.3
+        assert vx >= -coord._stop_speed(x - M.approach.min_reach_m - margin) - 1e-9
+
+
+@pytest.mark.parametrize("stick", [(1.0, 0.5), (0.3, 1.0), (-1.0, 0.2), (0.7, -0.7), (-1.0, 0.0)])
+def test_the_commanded_direction_is_the_sticks_from_the_first_cycle(stick):
+    coord = co.Coordinator(M)
+    x_axis, y_axis = stick
+    want = math.atan2(x_axis, y_axis)
+    _, outs = run(coord, pose_at(6.0, -0.4), co.Command(x_axis, y_axis), 150)
+    for o in outs:
+        vx, vy = o.cgd_velocity_m_s
+        assert math.atan2(vy, vx) == pytest.approx(want, abs=1e-9)
+    speed = math.hypot(*outs[-1].cgd_velocity_m_s)
+    assert speed == pytest.approx(0.39 * min(1.0, math.hypot(*stick)) if math.hypot(*stick) >= 1 else speed)
+
+
+def test_radial_shaping_keeps_the_direction_and_shapes_the_magnitude():
+    fwd, up = co.shape_stick(0.5, 1.0, 0.05, 0.3)
+    assert math.atan2(up, fwd) == pytest.approx(math.atan2(0.5, 1.0))
+    assert math.hypot(fwd, up) == pytest.approx(1.0)                # a corner is full deflection, not more
+    fwd, up = co.shape_stick(0.3, 0.4, 0.05, 0.3)
+    assert math.hypot(fwd, up) == pytest.approx(co.shape_axis(0.5, 0.05, 0.3))
+    assert co.shape_stick(0.03, 0.03, 0.05, 0.3) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("diverter", [False, True])
+def test_letting_go_is_a_controlled_stop_along_the_line(diverter):
+    coord = co.Coordinator(M)
+    cfg = coord.config
+    state, outs = run(coord, pose_at(5.0), co.Command(0.4, 1.0), 300, diverter)
+    v_full = outs[-1].cgd_velocity_m_s
+    u = (v_full[0] / math.hypot(*v_full), v_full[1] / math.hypot(*v_full))
+    travelled, speeds, prev = 0.0, [math.hypot(*v_full)], v_full
+    for k in range(300):
+        state, out = coord.coordinated(state, pose_at(5.0), co.Command(0.0, 0.0), 0.01, diverter)
+        vx, vy = out.cgd_velocity_m_s
+        assert vx * u[1] - vy * u[0] == pytest.approx(0.0, abs=1e-9)      # along the line, no sideways kick
+        assert vx * u[0] + vy * u[1] >= -1e-12                               # no reversal
+        assert math.hypot(vx - prev[0], vy - prev[1]) <= cfg.stop_accel_m_s2 * 0.01 + 1e-9
+        travelled += math.hypot(vx, vy) * 0.01
+        speeds.append(math.hypot(vx, vy))
+        prev = (vx, vy)
+        if out.spool_permille == co.NEUTRAL and (vx, vy) == (0.0, 0.0):
+            break
+    v0 = speeds[0]
+    stop_s = k * 0.01
+    bound_s = v0 / cfg.stop_accel_m_s2 + cfg.stop_accel_m_s2 / cfg.stop_jerk_m_s3 + 0.02
+    assert stop_s <= bound_s
+    assert travelled <= v0 * bound_s / 2 + v0 * 0.02
+    assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))
+    assert state.line is None and state.vx_m_s == 0.0
+
+
+def test_a_small_turn_stays_on_the_line_a_large_one_starts_a_new_line():
+    coord = co.Coordinator(M)
+    state, _ = run(coord, pose_at(5.0), co.Command(0.0, 1.0), 5)
+    line = state.line
+    assert (line.ux, line.uy) == (1.0, 0.0)
+    state, out = coord.coordinated(state, pose_at(5.01), co.Command(0.02, 1.0), 0.01, False)
+    assert state.line is line and out.cgd_velocity_m_s[1] == pytest.approx(0.0, abs=1e-12)
+    state, _ = coord.coordinated(state, pose_at(5.02, Y + 0.01), co.Command(0.5, 1.0), 0.01, False)
+    assert state.line is not line
+    assert (state.line.x0_m, state.line.y0_m) == pytest.approx((5.02, Y + 0.01))
 
 
 def test_coordinated_command_never_moves_beyond_max_reach():
@@ -142,18 +219,18 @@ def test_pump_scaling_keeps_the_rod_velocity_ratio():
 
 def test_path_hold_pushes_back_toward_the_latched_line():
     coord = co.Coordinator(M)
-    state = co.CoordinatorState(vx_m_s=0.39, line_y_m=Y)
-    low = pose_at(6.0, Y - 0.02)
+    state = co.CoordinatorState(vx_m_s=0.39, line=co.Line(5.0, Y, 1.0, 0.0))
+    low = pose_at(6.0, Y - 0.01)
     _, out = coord.coordinated(state, low, co.Command(0.0, 1.0), 0.01, False)
     cfg = coord.config
     assert out.cgd_velocity_m_s[1] == pytest.approx((cfg.path_hold_gain_1_s + cfg.path_hold_integral_1_s2 * 0.01)
-                                                    * 0.02, rel=1e-6)
+                                                    * 0.01, rel=1e-6)
 
 
 def test_path_hold_integral_removes_a_steady_offset_and_is_clamped():
     coord = co.Coordinator(M)
     cfg = coord.config
-    state = co.CoordinatorState(vx_m_s=0.39, line_y_m=Y)
+    state = co.CoordinatorState(vx_m_s=0.39, line=co.Line(5.0, Y, 1.0, 0.0))
     low = pose_at(6.0, Y - 0.01)
     for _ in range(1000):
         state, out = coord.coordinated(state, low, co.Command(0.0, 1.0), 0.01, False)
@@ -161,11 +238,16 @@ def test_path_hold_integral_removes_a_steady_offset_and_is_clamped():
     assert out.cgd_velocity_m_s[1] == pytest.approx(cfg.path_hold_max_m_s, rel=1e-6)
 
 
-def test_vertical_command_releases_the_line():
+def test_path_hold_works_on_a_line_in_any_direction():
     coord = co.Coordinator(M)
-    state = co.CoordinatorState(vx_m_s=0.2, line_y_m=Y)
-    state, _ = coord.coordinated(state, pose_at(6.0), co.Command(1.0, 1.0), 0.01, False)
-    assert state.line_y_m is None
+    u = (math.cos(math.radians(30)), math.sin(math.radians(30)))
+    state = co.CoordinatorState(vx_m_s=0.39 * u[0], vy_m_s=0.39 * u[1], line=co.Line(5.0, Y, *u))
+    off = pose_at(5.5 + 0.01 * u[1], Y + 0.5 * u[1] / u[0] - 0.01 * u[0])      # 10 mm right of the line
+    _, out = coord.coordinated(state, off, co.Command(u[1], u[0]), 0.01, False)
+    vx, vy = out.cgd_velocity_m_s
+    perp = -vx * u[1] + vy * u[0]
+    cfg = coord.config
+    assert perp == pytest.approx((cfg.path_hold_gain_1_s + cfg.path_hold_integral_1_s2 * 0.01) * 0.01, rel=1e-3)
 
 
 def test_stand_holds_the_cgd_attitude_in_coordinated_motion():

@@ -57,6 +57,9 @@ STROKES = tuple(c.stroke_m for c in M.cylinders)
 VALVES = machine_valves(M)
 DEADBAND = CFG.coordination.deadband
 JS_TIMEOUT_S = CFG.safety.joystick_timeout_s
+_C = CFG.coordination
+STOP_BOUND_S = _C.speed_diverter_m_s / _C.stop_accel_m_s2 + _C.stop_accel_m_s2 / _C.stop_jerk_m_s3 + 0.03
+"""The longest controlled stop after the stick is let go (from the diverter's speed), and a cycle's slack."""
 SENSOR_TIMEOUT_S = CFG.safety.sensor_timeout_s
 MAX_REACH_M = M.approach.max_reach_m
 REACH_TOL_M_S = 0.002
@@ -104,6 +107,8 @@ class Oracle:
     stand_button: bool = False
     deflected_in_hold: bool = False
     """A valid deflection (or stand button) was seen since enable was last pressed in a valid frame."""
+    neutral_since: float | None = None
+    """When a valid frame last went from deflected to neutral (the controlled stop's start), None while deflected."""
     sensor_at: list = field(default_factory=lambda: [None, None, None])
     rods: list = field(default_factory=lambda: [None, None, None])
     counters: list = field(default_factory=lambda: [None, None, None])
@@ -119,7 +124,12 @@ class Oracle:
                 was = self.js_valid and self.enable
                 self.js_at, self.js_valid = now_s, d.valid
                 self.enable = d.valid and d.pressed(BTN.enable)
+                was_deflected = self.deflected
                 self.deflected = d.valid and (abs(d.x) > DEADBAND or abs(d.y) > DEADBAND)
+                if self.deflected:
+                    self.neutral_since = None
+                elif was_deflected:
+                    self.neutral_since = now_s
                 self.stand_button = d.valid and (d.pressed(BTN.stand_extend) or d.pressed(BTN.stand_retract))
                 if not self.enable or not was:
                     self.deflected_in_hold = False
@@ -154,7 +164,10 @@ class Oracle:
         for i in range(3):
             if s[i] == 0:
                 continue
-            assert self.deflected or self.stand_button, f"{why}: section {i} moves with the joystick at neutral"
+            stopping = (self.deflected_in_hold and self.neutral_since is not None
+                        and now_s - self.neutral_since <= STOP_BOUND_S)
+            assert self.deflected or self.stand_button or stopping, \
+                f"{why}: section {i} moves with the joystick at neutral (beyond a controlled stop)"
             rod = self.rods[i]
             self.stroke_checks += (s[i] > 0 and rod >= STROKES[i] - 0.03) or (s[i] < 0 and rod <= 0.03)
             assert not (s[i] > 0 and rod >= STROKES[i]), f"{why}: extends rod {i} at {rod} >= stroke"
@@ -725,11 +738,17 @@ def _stick(h: Harness, x: float, y: float, n: int, frozen: bool = False) -> list
     return out
 
 
-def test_stick_back_to_neutral_with_enable_held_sends_neutral_next_cycle():
+def test_stick_back_to_neutral_with_enable_held_is_a_controlled_stop():
+    """Let go at full speed: the spools fall without a step back to neutral within the stop's stated time."""
     h = _active()
-    _stick(h, 0.0, 1.0, 40)
-    after = _stick(h, 0.0, 0.0, 2)
-    assert after[-1] == (0, 0, 0), f"spools at neutral stick: {after}"
+    moving = _stick(h, 0.0, 1.0, 150)
+    after = _stick(h, 0.0, 0.0, int(STOP_BOUND_S / 0.01) + 1)
+    assert moving[-1] != (0, 0, 0) and after[-1] == (0, 0, 0), f"spools at neutral stick: {after}"
+    first = next(k for k, s in enumerate(after) if s == (0, 0, 0))
+    assert all(s == (0, 0, 0) for s in after[first:])
+    assert 0.1 < first * 0.01 <= STOP_BOUND_S
+    boom = [abs(moving[-1][0])] + [abs(s[0]) for s in after[:first]]
+    assert all(b <= a + 40 for a, b in zip(boom, boom[1:])), boom
 
 
 def test_attitude_hold_does_not_move_the_stand_at_neutral_stick():

@@ -27,13 +27,26 @@ from gateway.kinematics import load_machine, motion
 from gateway.kinematics.geometry import CYLINDER_NAMES, Machine
 from gateway.runtime import FrameLog
 
+from sim.scenarios import job_of
+
 from .rig import SIM_STEP_S, Lockstep
 
+JOB_NAMES: tuple[str, ...] = ("felling", "sweep", "diagonal", "square")
 SESSIONS: dict[str, tuple[str, str]] = {
     "approach-standard": ("approach", "standard"),
     "approach-diverter": ("approach-diverter", "diverter"),
     "manual-standard": ("manual", "standard"),
+    **{k: v for job in JOB_NAMES for k, v in ((f"{job}-standard", (job, "standard")),
+                                              (f"{job}-diverter", (f"{job}-diverter", "diverter")),
+                                              (f"manual-{job}", (f"manual-{job}", "standard")))},
 }
+"""Session name -> (sim scenario, speed mode). Each job runs coordinated in both speed modes and as its
+manual-lever counterpart."""
+HEADING_SKIP_M = 0.02
+"""The heading error is judged after the first 2 cm of a leg (the issue's rule) and before its last 2 cm (the
+controlled stop's slow tail, where the path hold removes the last millimetres at a few mm/s)."""
+CHORD_M = 0.02
+"""The heading is that of 2 cm chords of the path (the issue measures it over 2 cm and longer stretches)."""
 ARRIVE_TOL_M = 0.01
 
 
@@ -61,6 +74,8 @@ class SessionResult:
     faults: list[str]
     """Every fault that was active at any time in the session."""
     final_state: str
+    legs: list[dict[str, Any]] = field(default_factory=list)
+    """Per straight leg of a job: time, deviation from its line, heading error, reach, stop distance."""
     trace: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -77,14 +92,14 @@ def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
 
 
 def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim", log_path: Path | None = None,
-                max_duration_s: float = 60.0, seed: int = 0,
+                max_duration_s: float = 240.0, seed: int = 0, config: GatewayConfig | None = None,
                 progress: Callable[[str], None] | None = None) -> SessionResult:
     """Run one session to the end of its operator script (or max_duration_s) and measure it."""
     from sim.scenarios import build_node
 
     scenario, speed_mode = SESSIONS[name]
     machine = machine or load_machine()
-    config = replace(GatewayConfig(), speed_mode=speed_mode)
+    config = replace(config or GatewayConfig(), speed_mode=speed_mode)
     core = GatewayCore(config, machine)
     node = build_node(scenario, machine=machine, seed=seed, trace_period_s=0.01)
     rig = Lockstep(core, node, sim_step_s=SIM_STEP_S, name="lp19-bench")
@@ -179,8 +194,9 @@ def _measure(name: str, scenario: str, speed_mode: str, machine: Machine, config
         "gw_cap": np.asarray(rec["cap"]), "gw_reach_cap": reach_cap, "gw_state": np.asarray(rec["state"]),
         "gw_flags": np.asarray(rec["flags"]),
     }
+    legs = leg_figures(tr, node.operator_state, node.operator) if job_of(scenario) else []
     return SessionResult(
-        name=name, scenario=scenario, speed_mode=speed_mode, duration_s=duration_s,
+        name=name, scenario=scenario, speed_mode=speed_mode, duration_s=duration_s, legs=legs,
         approach_time_s=approach_time, predicted_time_s=predicted,
         vertical_dev_max_m=dev_max, vertical_dev_rms_m=dev_rms, peak_reach_m=float(np.max(x)),
         reach_cap_from_m=float(rx[capped[0]]) if capped.size else None,
@@ -190,6 +206,64 @@ def _measure(name: str, scenario: str, speed_mode: str, machine: Machine, config
         frames_sim_tx=node.stats.frames_sent,
         rejected={r.name: n for r, n in core.counters.items() if n},
         faults=faults, final_state=core.report.state.name if core.report else "-", trace=arrays)
+
+
+def leg_figures(trace: dict[str, np.ndarray], state: Any, operator: Any) -> list[dict[str, Any]]:
+    """Each leg of a job measured on the true CGD path: the line is from where the leg began to its end point."""
+    from sim.operators import mark_time
+
+    t, x, y = trace["t_s"], trace["cgd_x_m"], trace["cgd_y_m"]
+    out = []
+    for k, leg in enumerate(operator.legs, 1):
+        t0, t_rel, t1 = (mark_time(state, f"{p}{k}") for p in ("leg", "stop", "dwell"))
+        if t0 is None:
+            break
+        t1 = float(t[-1]) if t1 is None else t1
+        seg = (t >= t0) & (t <= t1)
+        xs, ys, ts = x[seg], y[seg], t[seg]
+        length = math.hypot(leg.x_m - xs[0], leg.y_m - ys[0])
+        ux, uy = (leg.x_m - xs[0]) / length, (leg.y_m - ys[0]) / length
+        along = (xs - xs[0]) * ux + (ys - ys[0]) * uy
+        perp = (ys - ys[0]) * ux - (xs - xs[0]) * uy
+        path = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(xs), np.diff(ys)))])
+        marks = np.searchsorted(path, np.arange(0.0, path[-1], CHORD_M))
+        heading = [abs(math.degrees(math.atan2((ys[j] - ys[i]) * ux - (xs[j] - xs[i]) * uy,
+                                               (xs[j] - xs[i]) * ux + (ys[j] - ys[i]) * uy)))
+                   for i, j in zip(marks[:-1], marks[1:])
+                   if HEADING_SKIP_M <= along[i] and along[j] <= along[-1] - HEADING_SKIP_M]
+        rel = None if t_rel is None else int(np.searchsorted(ts, t_rel))
+        out.append({
+            "leg": k, "from_m": [float(xs[0]), float(ys[0])], "to_m": [leg.x_m, leg.y_m],
+            "direction_deg": math.degrees(math.atan2(uy, ux)), "length_m": length, "time_s": t1 - t0,
+            "dev_max_m": float(np.max(np.abs(perp))), "dev_rms_m": float(np.sqrt(np.mean(perp * perp))),
+            "heading_err_max_deg": max(heading) if heading else None,
+            "peak_reach_m": float(np.max(xs)), "min_reach_m": float(np.min(xs)),
+            "stop_distance_m": None if rel is None or rel >= len(xs) else float(along[-1] - along[rel]),
+            "overshoot_m": float(np.max(along) - length), "end_error_m": float(math.hypot(xs[-1] - leg.x_m,
+                                                                                      ys[-1] - leg.y_m)),
+        })
+    return out
+
+
+def legs_table(results: list[SessionResult]) -> str:
+    """One row per leg of every job session: the figures the issue asks for, coordinated beside manual."""
+    head = ("session", "leg", "dir", "len", "time", "dev max", "dev RMS", "heading", "reach", "stop", "overshoot")
+    unit = ("", "", "deg", "m", "s", "mm", "mm", "deg", "m", "mm", "mm")
+    rows = [head, unit]
+    for r in results:
+        for g in r.legs:
+            def mm(v: float | None) -> str:
+                return "-" if v is None else f"{v * 1000:.1f}"
+            rows.append((r.name, str(g["leg"]), f"{g['direction_deg']:.0f}", f"{g['length_m']:.2f}",
+                         f"{g['time_s']:.2f}", mm(g["dev_max_m"]), mm(g["dev_rms_m"]),
+                         "-" if g["heading_err_max_deg"] is None else f"{g['heading_err_max_deg']:.2f}",
+                         f"{g['min_reach_m']:.3f}-{g['peak_reach_m']:.3f}", mm(g["stop_distance_m"]),
+                         mm(g["overshoot_m"])))
+    if len(rows) == 2:
+        return ""
+    widths = [max(len(row[i]) for row in rows) + 2 for i in range(len(head))]
+    return "\n".join("".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths)))
+                     for row in rows)
 
 
 def summary_table(results: list[SessionResult]) -> str:
@@ -293,8 +367,16 @@ def run_bench(sessions: list[str], *, out_dir: Path, clock: str = "sim", log: bo
         print(json.dumps(doc, indent=2))
     else:
         print()
-        print(summary_table(results))
-        print()
+        approach = [r for r in results if not r.legs]
+        if approach:
+            print(summary_table(approach))
+            print()
+        legs = legs_table(results)
+        if legs:
+            print("Jobs, per straight leg (true CGD; line from the leg's start to its end; heading of 2 cm chords "
+                  "after the first and before the last 2 cm; stop = travel after the stick is let go):")
+            print(legs)
+            print()
         if log:
             print(f"frame logs (candump -L format; replay: python -m can.player FILE): "
                   f"{', '.join(str(out_dir / f'bench_{r.name}.log') for r in results)}")

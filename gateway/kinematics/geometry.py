@@ -69,11 +69,14 @@ class Cylinder:
 
 @dataclass(frozen=True)
 class Approach:
-    """The approach line of the CGD toward the tree: a horizontal line at height_m, reach limits along x."""
+    """The CGD's workspace: the approach line toward the tree (horizontal at height_m), the reach limits along x
+    and the height band along y that the coordinator holds the CGD inside whatever the direction of motion."""
 
     height_m: float
     min_reach_m: float
     max_reach_m: float
+    min_height_m: float = -math.inf
+    max_height_m: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -228,10 +231,15 @@ def parse_machine(data: dict[str, Any], source: str) -> Machine:
         height_m=_number(approach_t, "height_m", "approach", source, positive=False),
         min_reach_m=_number(approach_t, "min_reach_m", "approach", source),
         max_reach_m=_number(approach_t, "max_reach_m", "approach", source),
+        min_height_m=_number(approach_t, "min_height_m", "approach", source, positive=False, default=-math.inf),
+        max_height_m=_number(approach_t, "max_height_m", "approach", source, positive=False, default=math.inf),
     )
     if approach.max_reach_m <= approach.min_reach_m:
         raise ConfigError(source, "approach.max_reach_m",
                           f"must exceed approach.min_reach_m ({approach.min_reach_m:g} m), got {approach.max_reach_m:g}")
+    if not approach.min_height_m < approach.height_m < approach.max_height_m:
+        raise ConfigError(source, "approach.height_m", f"the approach line ({approach.height_m:g} m) must lie inside "
+                                                       f"the height band {approach.min_height_m:g}..{approach.max_height_m:g} m")
     cyl_t = _table(data, "cylinders", source)
     cylinders = tuple(_cylinder(n, _table(cyl_t, n, source, where="cylinders"), source) for n in CYLINDER_NAMES)
     hyd_t = _table(data, "hydraulics", source, required=False)
