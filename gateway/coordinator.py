@@ -262,17 +262,18 @@ class Coordinator:
         """The CGD velocity with each component into a workspace limit cut to what still stops at it.
 
         Direction-aware: motion away from a limit is never cut, motion along it (sliding) keeps its tangential
-        part. Returns (vx, vy, {cap name: remaining share of the speed toward that limit}).
+        part. A measured pose beyond a limit's stop margin (a valve's mismatch while sliding along it) gets a
+        component back inside, room / approach_time_constant_s. Returns (vx, vy, {cap name: remaining share of
+        the speed toward that limit}).
         """
         caps: dict[str, float] = {}
         for name, nx, ny, room in self._workspace(pose):
             toward = vx * nx + vy * ny
-            if toward <= 0.0:
-                continue
-            allowed = self._stop_speed(room)
+            allowed = self._stop_speed(room) if room > 0.0 else room / self.config.approach_time_constant_s
             if toward > allowed:
                 vx, vy = vx - (toward - allowed) * nx, vy - (toward - allowed) * ny
-                caps[name] = min(caps.get(name, 1.0), allowed / toward)
+                if toward > 0.0:                 # a cap on motion toward the limit (a push back in is not)
+                    caps[name] = min(caps.get(name, 1.0), max(0.0, allowed / toward))
         return vx, vy, caps
 
     def workspace_factor(self, pose: Pose, vx: float, vy: float) -> tuple[float, str | None]:
@@ -392,12 +393,17 @@ class Coordinator:
             return replace(reset(state), attitude_ref_rad=state.attitude_ref_rad), Output(
                 NEUTRAL, NEUTRAL, (0.0, 0.0), 1.0)
         svx, svy, slid = self.workspace_slide(pose, vx, vy)
-        if slid:
-            caps.update(slid)
+        caps.update(slid)
+        if (svx, svy) != (vx, vy):
             turned = svx * line.ux + svy * line.uy < math.cos(cfg.path_relatch_rad) * math.hypot(svx, svy)
             if turned:
                 line = Line(pose.x_m, pose.y_m, line.ux, line.uy)
-            vx, vy, ax, ay = svx, svy, 0.0, 0.0
+            dx, dy = svx - vx, svy - vy
+            d = math.hypot(dx, dy)
+            into = -(ax * dx + ay * dy) / d if d > 0.0 else 0.0
+            if into > 0.0:                       # the acceleration's part into the limit goes, the sliding part stays
+                ax, ay = ax + into * dx / d, ay + into * dy / d
+            vx, vy = svx, svy
         integral, hold = self._path_hold(state, line, pose, dt_s)
         cvx, cvy, slid_hold = self.workspace_slide(pose, vx - hold * line.uy, vy + hold * line.ux)
         for name, share in slid_hold.items():

@@ -82,6 +82,8 @@ class Rig:
     machine: Machine
     config: GatewayConfig = field(default_factory=GatewayConfig)
     start_reach_m: float | None = None
+    start_height_m: float | None = None
+    """None: on the approach line."""
     seed: int = 0
     sensor_noise_m: float = 0.03e-3
 
@@ -96,7 +98,8 @@ class Rig:
         self.stick = StickOperator()
         start = self.machine.approach.min_reach_m if self.start_reach_m is None else self.start_reach_m
         params = mach.machine_params(self.machine)
-        state = mach.initial_state_at(self.machine, start, self.machine.approach.height_m, params)
+        height = self.machine.approach.height_m if self.start_height_m is None else self.start_height_m
+        state = mach.initial_state_at(self.machine, start, height, params)
         scenario = "approach-diverter" if self.config.diverter else "approach"
         node_cfg = NodeConfig(pump_capacity_l_min=pump_capacity_l_min(scenario, self.machine),
                               sensor=SensorConfig(noise_std_m=self.sensor_noise_m))
