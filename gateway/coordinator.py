@@ -375,8 +375,7 @@ class Coordinator:
         v0, a0 = (state.vx_m_s, state.vy_m_s), (state.ax_m_s2, state.ay_m_s2)
         stopping = fwd == 0.0 and up == 0.0
         if stopping and v0 == (0.0, 0.0):
-            return replace(reset(state), attitude_ref_rad=state.attitude_ref_rad), Output(
-                NEUTRAL, NEUTRAL, (0.0, 0.0), 1.0)
+            return _at_rest(state)
         line, (want_vx, want_vy) = self._hold_line(state, pose, (fwd * vmax, up * vmax), v0)
         caps: dict[str, float] = {}
         if stopping:
@@ -390,8 +389,7 @@ class Coordinator:
             target, amax, jmax = (want_vx * factor, want_vy * factor), cfg.max_accel_m_s2, cfg.max_jerk_m_s3
         (vx, vy), (ax, ay) = rate_limit_vector(v0, a0, target, dt_s, amax, jmax)
         if stopping and (vx, vy) == (0.0, 0.0):
-            return replace(reset(state), attitude_ref_rad=state.attitude_ref_rad), Output(
-                NEUTRAL, NEUTRAL, (0.0, 0.0), 1.0)
+            return _at_rest(state)
         svx, svy, slid = self.workspace_slide(pose, vx, vy)
         caps.update(slid)
         if (svx, svy) != (vx, vy):
@@ -486,6 +484,11 @@ def _steady_eval(machine: Machine, pose: Pose, vx: float, vy: float,
     """The kinematic layer at the measured pose for a steady CGD velocity: the caps' prediction and the flags."""
     return evaluate_joints(machine, pose.theta1, pose.theta2, vx, vy, cgd_rad=pose.cgd_rad,
                            pump_capacity_l_min=pump_capacity_l_min, measured_rod_velocity_m_s=pose.rod_velocity_m_s)
+
+
+def _at_rest(state: CoordinatorState) -> tuple[CoordinatorState, Output]:
+    """Coordinated motion at rest (stick at neutral, stop finished): valves centred, the attitude reference kept."""
+    return replace(reset(state), attitude_ref_rad=state.attitude_ref_rad), Output(NEUTRAL, NEUTRAL, (0.0, 0.0), 1.0)
 
 
 def reset(state: CoordinatorState) -> CoordinatorState:

@@ -16,6 +16,7 @@ from typing import Any, Mapping, Protocol
 
 from gateway.codec import ActiveMode
 from gateway.config import ButtonConfig
+from gateway.coordinator import CoordinatorConfig
 from gateway.kinematics.cylinders import lever_arms_m
 from gateway.kinematics.geometry import Machine
 from gateway.safety import State
@@ -114,6 +115,42 @@ would: joystick at neutral, a short enable press every ACK_PERIOD_S until the di
 def _ready(gateway: GatewayView | None) -> bool:
     """No display seen (no gateway) counts as ready; otherwise the gateway must show READY."""
     return gateway is None or gateway.state == State.READY
+
+
+def _remember(history: tuple[tuple[float, MachinePose], ...], t_s: float, pose: MachinePose,
+              keep_s: float) -> tuple[tuple[float, MachinePose], ...]:
+    """Add the pose seen now and forget what is older than keep_s (the oldest kept is what a person reacts to)."""
+    history = history + ((t_s, pose),)
+    while len(history) > 1 and history[1][0] <= t_s - keep_s:
+        history = history[1:]
+    return history
+
+
+MODE_PHASES = ("neutral", "mode", "mode_release")
+
+
+def _mode_switch(op: Any, s: OperatorState, extra: dict[str, Any], t_s: float, in_phase: float,
+                 gateway: GatewayView | None) -> OperatorState:
+    """A person switching the gateway to manual: at rest press the mode button, let go, check the display, try
+    again (at most op.mode_tries) if it does not show MANUAL; then on to 'enable'."""
+    if s.phase == "neutral" and in_phase >= op.neutral_s and _ready(gateway):
+        extra["tries"] += 1
+        return _enter(s, "mode", t_s)
+    if s.phase == "mode" and in_phase >= op.press_s:
+        return _enter(s, "mode_release", t_s)
+    if s.phase == "mode_release" and in_phase >= op.mode_confirm_s:
+        retry = gateway is not None and gateway.mode != ActiveMode.MANUAL and extra["tries"] < op.mode_tries
+        return _enter(s, "neutral" if retry else "enable", t_s)
+    return s
+
+
+def _stand_button(op: Any, seen: MachinePose, stand_j: float, held: int) -> int:
+    """The stand button a person presses to level the CGD (+1 extend, -1 retract, 0 none): from attitude_tol_rad
+    off level, and held until within attitude_settle_rad."""
+    e_att = op.machine.cgd_attitude_rad - seen.cgd_attitude_rad
+    if abs(e_att) > op.attitude_tol_rad or (held != 0 and abs(e_att) > op.attitude_settle_rad):
+        return int(_sign(e_att * stand_j))
+    return 0
 
 
 @dataclass(frozen=True)
@@ -263,34 +300,17 @@ class ManualLeverOperator:
         return OperatorState("neutral", (("neutral", 0.0),),
                              extra={"history": (), "lever": (0.0, 0.0), "burst": False, "stand": 0, "tries": 0})
 
-    def _observed(self, history: tuple[tuple[float, MachinePose], ...], t_s: float, pose: MachinePose
-                  ) -> tuple[tuple[tuple[float, MachinePose], ...], MachinePose]:
-        """Remember pose, forget what is older than needed, return the one the person reacts to now."""
-        history = history + ((t_s, pose),)
-        cutoff = t_s - self.reaction_s
-        while len(history) > 1 and history[1][0] <= cutoff:
-            history = history[1:]
-        return history, history[0][1]
-
     def step(self, state: OperatorState, t_s: float, pose: MachinePose,
              gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:
         dt_s = 0.0 if state.last_t_s is None else max(t_s - state.last_t_s, 0.0)
         s = replace(state, last_t_s=t_s)
         extra = dict(s.extra)
-        history, seen = self._observed(extra["history"], t_s, pose)
-        extra["history"] = history
+        extra["history"] = _remember(extra["history"], t_s, pose, self.reaction_s)
+        seen = extra["history"][0][1]
         in_phase = t_s - s.phase_start_s
         b = self.buttons
-        if s.phase == "neutral" and in_phase >= self.neutral_s and _ready(gateway):
-            s = _enter(s, "mode", t_s)
-            extra["tries"] += 1
-        elif s.phase == "mode" and in_phase >= self.press_s:
-            s = _enter(s, "mode_release", t_s)
-        elif s.phase == "mode_release" and in_phase >= self.mode_confirm_s:
-            if gateway is not None and gateway.mode != ActiveMode.MANUAL and extra["tries"] < self.mode_tries:
-                s = _enter(s, "neutral", t_s)
-            else:
-                s = _enter(s, "enable", t_s)
+        if s.phase in MODE_PHASES:
+            s = _mode_switch(self, s, extra, t_s, in_phase, gateway)
         elif s.phase == "enable" and in_phase >= self.enable_settle_s:
             s = _enter(s, "work", t_s)
             if self.height_m is None:
@@ -335,11 +355,7 @@ class ManualLeverOperator:
         arm = _sign(ex) * _sign(arm_j[0]) * (self.reach_lever if ex > self.slow_zone_m else self.slow_lever)
         if burst:
             arm *= self.arm_during_burst
-        stand = 0
-        if self.correct_attitude:
-            e_att = self.machine.cgd_attitude_rad - seen.cgd_attitude_rad
-            if abs(e_att) > self.attitude_tol_rad or (extra["stand"] != 0 and abs(e_att) > self.attitude_settle_rad):
-                stand = int(_sign(e_att * stand_j))
+        stand = _stand_button(self, seen, stand_j, extra["stand"]) if self.correct_attitude else 0
         return arm, boom, stand, burst
 
 
@@ -368,8 +384,9 @@ class LegsOperator:
     legs: tuple[Leg, ...]
     machine: Machine | None = None
     manual: bool = False
-    stop_accel_m_s2: float = 1.0
-    stop_jerk_m_s3: float = 8.0
+    stop_accel_m_s2: float = CoordinatorConfig.stop_accel_m_s2
+    """The gateway's controlled stop, as the operator has learnt it (the default coordination tuning's)."""
+    stop_jerk_m_s3: float = CoordinatorConfig.stop_jerk_m_s3
     release_lead_s: float = 0.05
     """Let go this much earlier than the stop needs: the valves' flow lag (an operator learns it)."""
     neutral_s: float = 0.3
@@ -406,10 +423,7 @@ class LegsOperator:
         dt_s = 0.0 if state.last_t_s is None else max(t_s - state.last_t_s, 0.0)
         s = _track_stop(replace(state, last_t_s=t_s), t_s, pose, self.stop_distance_m)
         extra = dict(s.extra)
-        history = extra["history"] + ((t_s, pose),)
-        while len(history) > 1 and history[1][0] <= t_s - max(self.reaction_s, 0.05):
-            history = history[1:]
-        extra["history"] = history
+        history = extra["history"] = _remember(extra["history"], t_s, pose, max(self.reaction_s, 0.05))
         seen = history[0][1]
         speed = 0.0
         recent = next((h for h in history if h[0] >= t_s - 0.05), history[0])
@@ -418,17 +432,10 @@ class LegsOperator:
         in_phase = t_s - s.phase_start_s + 1e-9
         k = extra["leg"]
         ph = s.phase
-        if ph == "neutral" and in_phase >= self.neutral_s and _ready(gateway):
-            if self.manual:
-                s = _enter(s, "mode", t_s)
-                extra["tries"] += 1
-            else:
-                s = _enter(s, "enable", t_s)
-        elif ph == "mode" and in_phase >= self.press_s:
-            s = _enter(s, "mode_release", t_s)
-        elif ph == "mode_release" and in_phase >= self.mode_confirm_s:
-            retry = gateway is not None and gateway.mode != ActiveMode.MANUAL and extra["tries"] < self.mode_tries
-            s = _enter(s, "neutral" if retry else "enable", t_s)
+        if self.manual and ph in MODE_PHASES:
+            s = _mode_switch(self, s, extra, t_s, in_phase, gateway)
+        elif ph == "neutral" and in_phase >= self.neutral_s and _ready(gateway):
+            s = _enter(s, "enable", t_s)
         elif (ph == "enable" and in_phase >= self.enable_settle_s) or (
                 ph.startswith("dwell") and in_phase >= self.legs[k - 1].dwell_s):
             if k == len(self.legs):
@@ -493,11 +500,7 @@ class LegsOperator:
         arm_now, boom_now = extra["lever"]
         step_max = self.lever_rate_per_s * dt_s
         arm_l, boom_l = _slew(arm_now, arm_t, step_max), _slew(boom_now, boom_t, step_max)
-        stand = 0
-        e_att = self.machine.cgd_attitude_rad - seen.cgd_attitude_rad
-        if abs(e_att) > self.attitude_tol_rad or (extra["stand"] != 0 and abs(e_att) > self.attitude_settle_rad):
-            stand = int(_sign(e_att * stand_j))
-        return arm_l, boom_l, stand
+        return arm_l, boom_l, _stand_button(self, seen, stand_j, extra["stand"])
 
 
 class Scripted:

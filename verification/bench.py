@@ -27,16 +27,15 @@ from gateway.kinematics import load_machine, motion
 from gateway.kinematics.geometry import CYLINDER_NAMES, Machine
 from gateway.runtime import FrameLog
 
-from sim.scenarios import job_of
+from sim.scenarios import JOBS, job_of
 
 from .rig import SIM_STEP_S, Lockstep
 
-JOB_NAMES: tuple[str, ...] = ("felling", "sweep", "diagonal", "square")
 SESSIONS: dict[str, tuple[str, str]] = {
     "approach-standard": ("approach", "standard"),
     "approach-diverter": ("approach-diverter", "diverter"),
     "manual-standard": ("manual", "standard"),
-    **{k: v for job in JOB_NAMES for k, v in ((f"{job}-standard", (job, "standard")),
+    **{k: v for job in JOBS for k, v in ((f"{job}-standard", (job, "standard")),
                                               (f"{job}-diverter", (f"{job}-diverter", "diverter")),
                                               (f"manual-{job}", (f"manual-{job}", "standard")))},
 }
@@ -250,10 +249,12 @@ def legs_table(results: list[SessionResult]) -> str:
     head = ("session", "leg", "dir", "len", "time", "dev max", "dev RMS", "heading", "reach", "stop", "overshoot")
     unit = ("", "", "deg", "m", "s", "mm", "mm", "deg", "m", "mm", "mm")
     rows = [head, unit]
+
+    def mm(v: float | None) -> str:
+        return "-" if v is None else f"{v * 1000:.1f}"
+
     for r in results:
         for g in r.legs:
-            def mm(v: float | None) -> str:
-                return "-" if v is None else f"{v * 1000:.1f}"
             rows.append((r.name, str(g["leg"]), f"{g['direction_deg']:.0f}", f"{g['length_m']:.2f}",
                          f"{g['time_s']:.2f}", mm(g["dev_max_m"]), mm(g["dev_rms_m"]),
                          "-" if g["heading_err_max_deg"] is None else f"{g['heading_err_max_deg']:.2f}",

@@ -19,15 +19,13 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 from gateway import safety
-from gateway.actuators import SENSOR_MESSAGES
-from gateway.bounds import period_s
 from sim.faults import FaultSpec, parse_fault
 
 MATRIX, VCAN, SOAK = "matrix", "vcan", "soak"
 HARNESSES = (MATRIX, VCAN, SOAK)
 SPECIALS = ("flood", "let_go", "startup", "kill", "config")
-SENSOR_PERIOD_S = period_s(SENSOR_MESSAGES[0])
-JOYSTICK_PERIOD_S = period_s("BJM1")
+SENSOR_PERIOD_S = safety.Limits().sensor_period_s
+JOYSTICK_PERIOD_S = safety.Limits().joystick_period_s
 
 
 @dataclass(frozen=True)
