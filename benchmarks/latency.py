@@ -122,15 +122,25 @@ class SweepOperator:
     """
 
     lo_m: float
+    """Reach where the sweep turns forward again."""
     hi_m: float
+    """Reach where the sweep turns back."""
     deflection: float = 0.8
+    """Y deflection of the sweep, forward and back."""
     lift: float = 0.25
+    """Amplitude of the slow X wave, so the height changes too."""
     lift_period_s: float = 7.0
+    """Period of that wave."""
     neutral_s: float = 0.3
+    """At neutral at least this long before enable is pressed."""
     enable_settle_s: float = 0.2
+    """Enable held at neutral this long before the sweep starts."""
     rearm_s: float = 0.5
+    """Not ACTIVE on the display this long while sweeping: let go and start again from neutral."""
     neutral_timeout_s: float = 5.0
+    """Press enable after this long at neutral even if the display never shows READY."""
     buttons: ButtonConfig = ButtonConfig()
+    """The gateway's button assignment: which one is enable."""
 
     def start(self) -> OperatorState:
         return OperatorState("neutral", (("neutral", 0.0),), extra={"rearms": 0, "inactive_since": None})

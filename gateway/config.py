@@ -34,8 +34,11 @@ class BusConfig:
     """python-can bus; a field left out (None) is taken from python-can's own configuration."""
 
     interface: str | None = None
+    """The python-can interface (socketcan on the machine); None: python-can's own configuration names it."""
     channel: str | None = None
+    """The CAN channel: can0 on the machine, vcan0 on the bench."""
     bitrate: int | None = 250_000
+    """bit/s; 250 kbit/s is J1939's (checked against the CAN rates 125k / 250k / 500k / 1M)."""
 
 
 @dataclass(frozen=True)
@@ -43,10 +46,15 @@ class AddressConfig:
     """J1939 source addresses: the joystick's (configurable per machine), the sensors', the gateway's."""
 
     joystick_sa: int = 0x13
+    """The joystick's (BJM1's sender); it differs between machines, so it is set here rather than in the DBC."""
     boom_sensor_sa: int = 0x30
+    """The boom cylinder's position sensor."""
     arm_sensor_sa: int = 0x31
+    """The arm cylinder's position sensor."""
     stand_sensor_sa: int = 0x32
+    """The stand cylinder's position sensor (the three are sensor_sas, in cylinder order)."""
     gateway_sa: int = 0x2A
+    """The gateway's own: the source of its valve setpoints, GatewayStatus, GatewayCounters and DM1."""
 
 
 @dataclass(frozen=True)
@@ -54,11 +62,15 @@ class LoopConfig:
     """Cycle and transmit periods."""
 
     cycle_s: float = 0.010
+    """The control cycle: valve setpoints go out every cycle, 10 ms like the position sensors' period."""
     bam_gap_s: float = 0.050
+    """Spacing of a DM1's transport-protocol (BAM) packets when it needs more than 8 bytes: J1939-21's shortest."""
     status_period_s: float = field(default_factory=dbc_period("GatewayStatus"))
     """The gateway's own transmit periods are the DBC's GenMsgCycleTime (not settings: edit the DBC)."""
     counters_period_s: float = field(default_factory=dbc_period("GatewayCounters"))
+    """GatewayCounters' period (the DBC's 1 s): the count of rejected frames by reason, for a monitor."""
     dm1_period_s: float = field(default_factory=dbc_period("DM1"))
+    """DM1's period (the DBC's 1 s); a change of the active faults sends it at once as well."""
 
 
 LOOP_BOUNDS: dict[str, Bound] = {
@@ -76,7 +88,9 @@ class ButtonConfig:
     mode_toggle: int = 2
     """A press toggles coordinated / manual mode."""
     stand_extend: int = 3
+    """Manual mode: held, the stand cylinder extends (coordinated mode levels the CGD itself)."""
     stand_retract: int = 4
+    """Manual mode: held, the stand cylinder retracts; both held cancel out."""
 
 
 @dataclass(frozen=True)
@@ -84,16 +98,27 @@ class GatewayConfig:
     """The whole gateway configuration."""
 
     source: str = "<defaults>"
+    """The file the config was loaded from, named in every ConfigError ("<defaults>" when built in code)."""
     machine_file: str | None = None
+    """The machine file, resolved against the config file's folder; None: the packaged LP-19 (lp19.toml)."""
     speed_mode: str = "standard"
+    """One of SPEED_MODES: "standard" (0.39 m/s at full deflection) or "diverter" (0.67 m/s, pump + diverter)."""
     bus: BusConfig = BusConfig()
+    """[bus]: where python-can finds the CAN bus."""
     addresses: AddressConfig = AddressConfig()
+    """[addresses]: the J1939 source addresses, all different."""
     loop: LoopConfig = LoopConfig()
+    """[loop]: the control cycle and the BAM packet spacing."""
     buttons: ButtonConfig = ButtonConfig()
+    """[buttons]: which BJM1 button does what, each its own."""
     coordination: CoordinatorConfig = CoordinatorConfig()
+    """[coordination]: the coordinator's shaping, speeds and limits (gateway.coordinator)."""
     estimator: EstimatorConfig = EstimatorConfig()
+    """[estimator]: each cylinder's Kalman filter; its timeout is the safety section's sensor timeout."""
     twin: TwinConfig = TwinConfig()
+    """[twin]: the plausibility twin's uncertainties and windows (gateway.plausibility)."""
     safety: Limits = field(default_factory=Limits)
+    """[safety]: the supervisor's timeouts and error counters (gateway.safety)."""
 
     @property
     def diverter(self) -> bool:
@@ -223,6 +248,10 @@ def _check(cfg: GatewayConfig) -> None:
     if c.brake_accel_m_s2 > c.max_accel_m_s2:
         raise ConfigError(src, "coordination.brake_accel_m_s2",
                           f"must not exceed max_accel_m_s2 ({c.max_accel_m_s2:g}), got {c.brake_accel_m_s2:g}")
+    if c.stroke_cushion_m < c.stroke_stop_margin_m + 0.01:
+        raise ConfigError(src, "coordination.stroke_cushion_m",
+                          f"must be at least 10 mm longer than stroke_stop_margin_m ({c.stroke_stop_margin_m:g}), "
+                          f"got {c.stroke_cushion_m:g}")
     if not limits_valid(cfg.safety):
         raise ConfigError(src, "safety", "thresholds inconsistent: need 1 <= integrity_fault_threshold <= "
                                          "integrity_count_max and occurrence_count_max <= 126")

@@ -34,31 +34,64 @@ class CoordinatorConfig:
     """Tuning of the coordination pipeline; every limit is data (the gateway config's [coordination])."""
 
     deadband: float = 0.05
+    """Share of the stick's (or a manual lever's) travel around neutral that asks for nothing."""
     expo: float = 0.3
+    """Stick response beyond the deadband: 0 linear .. 1 cubic, for fine control near neutral."""
     speed_standard_m_s: float = 0.39
+    """CGD speed at full deflection in the standard speed mode (Table 1)."""
     speed_diverter_m_s: float = 0.67
+    """CGD speed at full deflection with the diverter's flow added (Table 1)."""
     max_accel_m_s2: float = 0.6
+    """Limit on the CGD velocity vector's acceleration, so the command never steps and the head does not swing."""
     max_jerk_m_s3: float = 4.0
+    """Limit on the rate of change of that acceleration (an S-curve start and end)."""
     stop_accel_m_s2: float = 1.0
     """Deceleration of the controlled stop when the stick is let go (a fault still goes neutral at once)."""
     stop_jerk_m_s3: float = 8.0
+    """Jerk of the controlled stop; with stop_accel_m_s2 it sets how far the CGD runs on after a let-go."""
     brake_accel_m_s2: float = 0.35
+    """Deceleration planned toward a reach or height limit; at most max_accel_m_s2 (checked on load)."""
     approach_time_constant_s: float = 0.12
+    """Exponential tail of every stop at a limit (speed <= room / T, no overshoot); also how fast a pose found
+    beyond a margin is pushed back inside."""
     reach_stop_margin_m: float = 0.003
+    """The CGD stops this far inside the machine file's reach and height limits, never beyond them."""
     stroke_stop_margin_m: float = 0.025
+    """A rod stops this far before its cylinder's end stop (at least the 5 mm stroke tolerance)."""
     rod_brake_accel_m_s2: float = 0.3
+    """Rod deceleration planned toward an end stop: the stroke cap lets each rod go only as fast as it can stop."""
+    stroke_cushion_m: float = 0.05
+    """End-stop damping: within this distance of a stroke end a rod's speed toward it falls linearly, from
+    stroke_cushion_speed_m_s where the cushion starts to 0 at the stop margin (like a cylinder's own cushion)."""
+    stroke_cushion_speed_m_s: float = 0.1
+    """The fastest a rod may enter the cushion (a full-flow rod runs at about 0.2 m/s)."""
     singularity_slow_condition: float = 6.0
+    """Jacobian condition number where the CGD starts to slow, linearly to 0 at the machine file's limit."""
     path_hold_gain_1_s: float = 8.0
+    """Sideways correction speed per metre off the held line (m/s per m); above 10 /s it would oscillate against
+    the valves' 60 ms lag."""
     path_hold_integral_1_s2: float = 20.0
+    """Integral gain of that correction: removes the steady offset a valve's deadband or gain error leaves."""
     path_hold_max_m_s: float = 0.12
+    """Clamp on the correction and on its integral (anti-windup): a correction, never a motion of its own."""
     path_relatch_rad: float = 0.05
     """A stick direction this far from the held line starts a new line from where the CGD is; closer, the
     command is kept on the held line (a hand's wobble does not bend the path)."""
     attitude_gain_1_s: float = 3.0
+    """Stand correction rate per radian the CGD's attitude is off the one it had when the motion began."""
     attitude_deadband_rad: float = 0.003
+    """Attitude errors below this are left alone, so the stand does not chatter at its valve's deadband."""
     attitude_max_rad_s: float = 0.3
+    """Clamp on the stand's correction rate."""
     manual_expo: float = 0.0
+    """Manual levers' response: 0 linear, so a full lever asks for its section's full flow."""
     manual_rod_accel_m_s2: float = 1.0
+    """Manual mode's rod acceleration limit: a lever step never slams a cylinder (a let-go lever stops at once)."""
+
+    @property
+    def cushion_rate_1_s(self) -> float:
+        """Slope of the end-stop cushion: allowed speed toward an end per metre of room before its stop margin."""
+        return self.stroke_cushion_speed_m_s / (self.stroke_cushion_m - self.stroke_stop_margin_m)
 
 
 BOUNDS: Mapping[str, Bound] = {
@@ -76,6 +109,8 @@ BOUNDS: Mapping[str, Bound] = {
     "reach_stop_margin_m": Bound(0.0, 0.1, "stop inside the reach limits, never beyond"),
     "stroke_stop_margin_m": Bound(0.005, 0.2, "at least the 5 mm stroke tolerance before an end stop"),
     "rod_brake_accel_m_s2": Bound(0.05, 2.0, "the rod deceleration planned toward an end stop"),
+    "stroke_cushion_m": Bound(0.03, 0.2, "longer than the stop margin: at least the last 50 mm are damped"),
+    "stroke_cushion_speed_m_s": Bound(0.01, 0.2, "a rod enters the cushion no faster than full flow"),
     "singularity_slow_condition": Bound(1.0, 1000.0, "a condition number (and below the machine's limit, checked "
                                                      "against the machine file)"),
     "path_hold_gain_1_s": Bound(0.0, 10.0, "more than 10 /s oscillates against the 60 ms valve lag"),
@@ -135,14 +170,21 @@ class CoordinatorState:
     """What the coordinator carries from one cycle to the next (reset whenever motion is not allowed)."""
 
     vx_m_s: float = 0.0
+    """The rate limit's CGD velocity along x last cycle, scaled by the stroke and pump caps (path hold not added)."""
     vy_m_s: float = 0.0
+    """Likewise along y."""
     ax_m_s2: float = 0.0
+    """The rate limit's CGD acceleration along x: the jerk limit bounds how fast it may change."""
     ay_m_s2: float = 0.0
+    """The rate limit's CGD acceleration along y."""
     line: Line | None = None
     """The line the CGD is held on while it moves (None at rest: the next motion starts a new one)."""
     line_integral_m_s: float = 0.0
+    """The path hold's integral term (m/s), clamped to path_hold_max_m_s; 0 again on every new line."""
     attitude_ref_rad: float | None = None
+    """The CGD attitude the stand holds: latched when coordinated motion begins, kept at rest until a reset."""
     rods_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Manual mode's rod velocities sent last cycle, where its rod acceleration limit starts (boom, arm, stand)."""
 
 
 @dataclass(frozen=True)
@@ -297,7 +339,8 @@ class Coordinator:
                 room = ext - cfg.stroke_stop_margin_m
             else:
                 continue
-            allowed = stop_speed(room, cfg.rod_brake_accel_m_s2, cfg.approach_time_constant_s)
+            allowed = min(stop_speed(room, cfg.rod_brake_accel_m_s2, cfg.approach_time_constant_s),
+                          cfg.cushion_rate_1_s * max(room, 0.0))
             factor = min(factor, allowed / abs(v))
         return factor
 
@@ -408,7 +451,7 @@ class Coordinator:
             caps[name] = min(caps.get(name, 1.0), share)
         att_ref = pose.cgd_rad if state.attitude_ref_rad is None else state.attitude_ref_rad
         att_err = att_ref - pose.cgd_rad
-        att_err = 0.0 if abs(att_err) < cfg.attitude_deadband_rad else att_err
+        att_err = math.copysign(max(abs(att_err) - cfg.attitude_deadband_rad, 0.0), att_err)  # no step at its edge
         att_rate = max(-cfg.attitude_max_rad_s, min(cfg.attitude_max_rad_s, cfg.attitude_gain_1_s * att_err))
         rates = link_rates(self.machine, pose.theta1, pose.theta2, cvx, cvy)
         rods = tuple(float(v) for v in rod_velocities_m_s(self.machine, pose.theta1, pose.theta2, rates.omega1,

@@ -96,13 +96,21 @@ class Lamps:
     """DM1 lamp status (00 off, 01 on) and flash codes (00 slow, 01 fast, 11 do not flash) of byte 0 and 1."""
 
     mil: int = 0
+    """Malfunction indicator lamp, for emission-related faults: the gateway has none, so it stays off."""
     red_stop: int = 0
+    """Red stop lamp: the supervisor lights it while an active fault's cause is still present."""
     amber_warning: int = 0
+    """Amber warning lamp: lit while any DTC is reported, a latched fault (until acknowledged) or an advisory."""
     protect: int = 0
+    """Protect lamp, for a non-electronic subsystem's fault: not used by the gateway."""
     flash_mil: int = 3
+    """The MIL's flash code; 3 (binary 11): steady, as all of the gateway's lamps are."""
     flash_red_stop: int = 3
+    """The red stop lamp's flash code, 3: steady."""
     flash_amber_warning: int = 3
+    """The amber warning lamp's flash code, 3: steady."""
     flash_protect: int = 3
+    """The protect lamp's flash code, 3: steady."""
 
     def __post_init__(self) -> None:
         for name in self.__slots__:
@@ -218,8 +226,11 @@ class Dm1Message:
     started_s: float
     """Its frame, or the BAM's TP.CM."""
     lamps: Lamps
+    """Its lamp bytes (0 and 1)."""
     dtcs: tuple[Dtc, ...]
+    """Its active DTCs in the order sent; empty when it carried only SPN 0 / FMI 0 (no fault)."""
     via_bam: bool
+    """True if it came as a BAM (the gateway sends one for more than one DTC), False for a single frame."""
 
     @property
     def codes(self) -> set[tuple[int, int]]:

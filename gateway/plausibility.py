@@ -61,7 +61,9 @@ class TwinConfig:
     """Residual always allowed: sensor noise and quantisation (0.05 mm steps, 0.03 mm noise) with a wide margin.
     It sets the slowest drift caught with the valves closed: floor / long window = 0.25 mm/s."""
     short_window_s: float = 0.25
+    """The short window: fast faults, within a few cycles."""
     medium_window_s: float = 1.0
+    """The medium window: a slow drift soon after a motion stops."""
     long_window_s: float = 4.0
     """The short window catches fast faults within a few cycles, the medium one a slow drift soon after a motion
     stops (its allowance has left the window after 1 s), the long one the slowest (a drift of 1 mm/s with the
@@ -122,19 +124,27 @@ class RodTwin:
     """One rod's twin state: the model's velocity, the cumulative sums, the latched reference."""
 
     v_model_m_s: float = 0.0
+    """The model's rod velocity: a first-order lag (lag_s) toward what the held spools ask for."""
     reading_m: float | None = None
+    """The last reading, where the next one's displacement is measured from (None before the first)."""
     unmatched_m: float = 0.0
     """Predicted displacement since the last reading (cycles without a new frame): matched when one comes."""
     cum_residual_m: float = 0.0
+    """Running sum of measured minus predicted displacement; a window's residual is a difference of two sums."""
     cum_allowance_m: float = 0.0
+    """Running sum of what the gain, deadband and lag tolerances allow of that residual."""
     history: deque[tuple[float, float]] = field(default_factory=deque)
     """(cum_residual_m, cum_allowance_m) of the last long-window cycles, oldest first."""
     ref_m: float | None = None
     """While a fault of this rod is latched: where the twin has the rod."""
     bound_m: float = 0.0
+    """While latched: how far a reading may lie from ref_m and agree (the short window's allowance + floor)."""
     agree_since_s: float | None = None
+    """When the readings began to agree with ref_m (None: they do not, or no fault is latched)."""
     verdict: RodVerdict | None = None
+    """The last cycle's check (None before the first)."""
     decay_dt_s: float = -1.0
+    """The dt that decay was computed for (-1: none yet)."""
     decay: float = 0.0
     """The lag's decay over the last dt (the cycle is nearly always the same: computed once)."""
 

@@ -210,11 +210,17 @@ class LoopStats:
     """Timing of a real-time run: cycles, overruns and the measured cycle period."""
 
     cycles: int = 0
+    """Gateway cycles run (core.step calls)."""
     overruns: int = 0
+    """Times the loop fell more than a whole cycle behind its schedule: the schedule restarts then, not caught up."""
     frames_in: int = 0
+    """Frames handed to the gateway (error and remote frames, and our own BCM echoes, are not)."""
     frames_out: int = 0
+    """Frames sent: directly, or by the kernel's broadcast manager."""
     send_errors: int = 0
+    """Sends the bus (or the broadcast manager) refused: counted and passed over, the valves time out on their own."""
     periods_s: list[float] = field(default_factory=list)
+    """The measured time between cycle starts (s), the first keep_periods of them."""
     bcm_frames: int = 0
     """Frames the kernel's broadcast manager sent for us (seen as their loopback; counted in frames_out too)."""
 

@@ -30,8 +30,11 @@ class MachineParams:
     """Everything fixed about one simulated machine: geometry, true valve sections, velocity lag."""
 
     machine: Machine
+    """The geometry and cylinders, the same machine file the gateway reads."""
     valves: tuple[ValveCharacteristic, ValveCharacteristic, ValveCharacteristic]
+    """The sections' true characteristics (boom, arm, stand), apart from the gateway's model unless nominal."""
     velocity_lag_s: float = VELOCITY_LAG_S
+    """Time constant of each rod velocity's first-order lag toward what its flow gives."""
 
 
 def machine_params(machine: Machine, *, nominal: bool = False, gain: Triple = TRUE_GAIN,
@@ -53,8 +56,11 @@ class SimMachine:
     """State of the machine: rod extensions (m from retracted) and rod velocities, boom/arm/stand."""
 
     params: MachineParams
+    """What does not change while it runs."""
     extension_m: Triple
+    """Rod extensions from retracted, each within 0..stroke (the end stops hold them there)."""
     velocity_m_s: Triple = (0.0, 0.0, 0.0)
+    """Rod velocities, + extending; zero toward an end stop the rod is at."""
     flow_l_min: Triple = (0.0, 0.0, 0.0)
     """Flow delivered to each section in the last step (after the pump limit), signed like the rod motion."""
     pump_scale: float = 1.0
@@ -66,13 +72,21 @@ class MachinePose:
     """Where the machine is: CGD point A, its attitude, the elbow B, and the absolute link angles."""
 
     cgd_x_m: float
+    """CGD point A's reach, from the boom pivot O1 toward the tree."""
     cgd_y_m: float
+    """A's height above O1 (the approach line is at the machine file's height_m)."""
     cgd_attitude_rad: float
+    """The CGD's absolute attitude, which the stand cylinder sets."""
     elbow_x_m: float
+    """The boom-arm joint B, x."""
     elbow_y_m: float
+    """The boom-arm joint B, y."""
     theta1_rad: float
+    """The boom's angle, absolute (from the base x axis)."""
     theta2_rad: float
+    """The arm's angle, absolute as well."""
     valid: bool
+    """False where a rod length cannot close its triangle (the angles are then the nearest closing length's)."""
 
 
 def section_flows_l_min(params: MachineParams, spool_permille: Triple,

@@ -44,14 +44,19 @@ class NodeConfig:
     pump_capacity_l_min: float | None = 300.0
     """None: no pump limit."""
     max_substep_s: float = 0.001
+    """Longest step of the machine model: a longer tick of the caller's loop is split into equal substeps."""
     sensor_period_s: float = field(default_factory=dbc_period(*SENSOR_MESSAGES))
     """The machine's nodes send at the DBC's cycle times."""
     joystick_period_s: float = field(default_factory=dbc_period("BJM1"))
+    """BJM1's period: the operator is stepped and a joystick frame sent once per period."""
     trace_period_s: float = 0.0
     """0: a trace row every step."""
     setpoint_timeout_s: float = valves.SETPOINT_TIMEOUT_S
+    """The valve controller's: a section without a valid setpoint frame this long goes neutral by itself."""
     check_counter: bool = False
+    """True: the valve controller ignores a frame that repeats the last counter (stale: no refresh of the timeout)."""
     sensor: SensorConfig = SensorConfig()
+    """The position sensors' noise and the status they report."""
     fault_clock_phase: str | None = None
     """Fault times count from when the operator entered this phase (None: from the node's start); before it, no
     fault is active. A real-time bench whose gateway was slow to come up still gets its fault mid-motion."""
@@ -62,12 +67,19 @@ class NodeStats:
     """What the node did, for the status line and the bench summary."""
 
     steps: int = 0
+    """step() calls: ticks of the caller's loop."""
     frames_received: int = 0
+    """Frames handed to the node, GatewayStatus included."""
     frames_sent: int = 0
+    """Frames the node sent, counted after the fault injector (dropped ones are not, delayed ones when sent)."""
     sensor_ticks: int = 0
+    """Sensor periods on which the position frames went out."""
     joystick_ticks: int = 0
+    """Joystick periods: operator steps, one BJM1 frame each."""
     missed_sensor_ticks: int = 0
+    """Sensor periods the caller's loop came too late for: skipped, not sent in a burst."""
     status_frames: int = 0
+    """GatewayStatus frames received: what the operator sees of the gateway on the cab display."""
 
 
 @dataclass

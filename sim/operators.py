@@ -19,6 +19,7 @@ from gateway.config import ButtonConfig
 from gateway.coordinator import CoordinatorConfig
 from gateway.kinematics.cylinders import lever_arms_m
 from gateway.kinematics.geometry import Machine
+from gateway.kinematics.motion import stop_from
 from gateway.safety import State
 
 from .machine import MachinePose
@@ -175,23 +176,37 @@ class ApproachOperator:
     """
 
     deflection: float = 1.0
+    """Y deflection pushed forward, and pulled back on the way home (1: full stick)."""
     max_reach_m: float = 8.0
+    """Where the push forward goes: the reach limit of the packaged LP-19's approach."""
     return_x_m: float = 3.8
+    """Where the way back ends: the approach's minimum reach."""
     neutral_s: float = 0.3
+    """At neutral at least this long, and READY on the display, before enable is pressed."""
     enable_settle_s: float = 0.2
+    """Enable held at neutral this long before the stick moves (the gateway arms on the press)."""
     hold_s: float = 0.5
+    """At the far end, enable held at neutral this long before the way back."""
     release_s: float = 0.3
+    """After the way back, enable held at neutral this long, then done."""
     near_reach_m: float = 0.5
     """Stopping closer than this to max reach ends the forward push."""
     arrive_tol_m: float = 0.02
+    """Within this of max_reach_m the CGD is there: the at_max_reach mark."""
     return_tol_m: float = 0.05
+    """Within this of return_x_m the CGD is home: the back_at_start mark."""
     stop_distance_m: float = 0.005
+    """The CGD staying within this of where it was counts as standing still (the stop detector)."""
     stop_window_s: float = 0.3
+    """Standing still this long ends a push (near max reach) or the way back (away from it)."""
     forward_timeout_s: float = 40.0
+    """The push forward ends after this long whatever the CGD does."""
     back_timeout_s: float = 40.0
+    """The way back ends after this long likewise."""
     neutral_timeout_s: float = 5.0
     """Press enable after this long at neutral even if the gateway never shows READY."""
     buttons: ButtonConfig = ButtonConfig()
+    """The gateway's button assignment: which one is enable."""
 
     def start(self) -> OperatorState:
         return OperatorState("neutral", (("neutral", 0.0),))
@@ -269,32 +284,53 @@ class ManualLeverOperator:
     """
 
     machine: Machine
+    """The kinematics the operator reads the levers' directions from (cgd_per_rod) and the level attitude."""
     target_x_m: float = 8.0
+    """The reach worked toward; arrived within arrive_tol_m of it, as seen."""
     height_m: float | None = None
     """Height to hold; None holds the height at the start of work."""
     tolerance_m: float = 0.15
+    """Height error, as seen, that starts a boom burst."""
     settle_m: float = 0.05
+    """A burst goes on until the height error is within this."""
     reaction_s: float = 0.3
+    """The operator acts on the pose seen this long ago: a person's reaction time."""
     reach_lever: float = 0.4
+    """Arm lever while farther than slow_zone_m from the target."""
     slow_lever: float = 0.2
+    """Arm lever within slow_zone_m of the target."""
     slow_zone_m: float = 0.8
+    """Distance to the target where the arm lever eases to slow_lever."""
     burst_lever: float = 0.2
+    """Boom lever in a burst per tolerance_m of height error (in proportion to the error, full at most)."""
     arm_during_burst: float = 0.3
     """Arm lever kept during a boom burst, as a fraction: 0 = strictly one lever at a time."""
     lever_rate_per_s: float = 4.0
+    """How fast a hand moves a lever, in lever travel per second (4: from neutral to full in 0.25 s)."""
     attitude_tol_rad: float = math.radians(8.0)
+    """CGD attitude error, as seen, at which a stand button is pressed."""
     attitude_settle_rad: float = math.radians(2.0)
+    """The stand button is held until the error is within this."""
     correct_attitude: bool = True
+    """False: the stand buttons are never pressed."""
     arrive_tol_m: float = 0.1
+    """Within this of target_x_m, as seen, the work is done."""
     neutral_s: float = 0.3
+    """At neutral this long, and READY on the display, before the mode press."""
     press_s: float = 0.15
+    """How long the mode button is held."""
     mode_confirm_s: float = 0.4
     """Wait after the mode press before checking the display: GatewayStatus comes every 100 ms."""
     enable_settle_s: float = 0.2
+    """Enable held this long before the levers move."""
     hold_s: float = 0.5
+    """After arriving, enable held at rest this long, then done."""
     mode_tries: int = 3
+    """Mode presses at the most while the display does not show MANUAL."""
     work_timeout_s: float = 120.0
+    """The work ends after this long even short of the target."""
     buttons: ButtonConfig = ButtonConfig()
+    """The gateway's button assignment: enable, the mode button and the stand buttons."""
 
     def start(self) -> OperatorState:
         return OperatorState("neutral", (("neutral", 0.0),),
@@ -387,8 +423,9 @@ class LegsOperator:
     stop_accel_m_s2: float = CoordinatorConfig.stop_accel_m_s2
     """The gateway's controlled stop, as the operator has learnt it (the default coordination tuning's)."""
     stop_jerk_m_s3: float = CoordinatorConfig.stop_jerk_m_s3
-    release_lead_s: float = 0.05
-    """Let go this much earlier than the stop needs: the valves' flow lag (an operator learns it)."""
+    release_lead_s: float = 0.08
+    """Let go this much earlier than the stop needs: a joystick period and the valves' flow lag (an operator
+    learns it)."""
     neutral_s: float = 0.3
     press_s: float = 0.15
     mode_confirm_s: float = 0.4
@@ -414,9 +451,8 @@ class LegsOperator:
                              extra={"history": (), "lever": (0.0, 0.0), "stand": 0, "tries": 0, "leg": 0})
 
     def _stop_distance_m(self, speed_m_s: float) -> float:
-        """What the gateway's controlled stop needs from this speed (S-curve: v/2 (v/a + a/j))."""
-        a, j = self.stop_accel_m_s2, self.stop_jerk_m_s3
-        return 0.5 * speed_m_s * (speed_m_s / a + a / j)
+        """What the gateway's controlled stop needs from this speed (its S-curve)."""
+        return stop_from(speed_m_s, self.stop_accel_m_s2, self.stop_jerk_m_s3)[1] if speed_m_s > 0.0 else 0.0
 
     def step(self, state: OperatorState, t_s: float, pose: MachinePose,
              gateway: GatewayView | None = None) -> tuple[OperatorState, JoystickCommand]:

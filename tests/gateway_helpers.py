@@ -16,11 +16,11 @@ Every cycle is recorded: ``rig.history`` holds (t, frames received, frames sent,
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
 from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, OtherFrame, ValveFrame, frame_crc
 from gateway.config import GatewayConfig
-from gateway.core import CycleReport, GatewayCore
+from gateway.core import GatewayCore
 from gateway.j1939 import Dm1Message, Frame, parse_id, read_dm1s
 from gateway.kinematics.geometry import Machine
 from gateway.safety import State
@@ -147,6 +147,14 @@ class Rig:
             self.stick.command = command
         n = round(seconds / CYCLE_S)
         return [self.cycle() for _ in range(n)]
+
+    def steps(self, seconds: float, command: JoystickCommand | None = None) -> Iterator[Cycle]:
+        """Like run, but yields each cycle as it ends, so a check sees the simulated machine at that cycle
+        (run's list is only complete when the machine has moved on to its last cycle)."""
+        if command is not None:
+            self.stick.command = command
+        for _ in range(round(seconds / CYCLE_S)):
+            yield self.cycle()
 
     def run_until(self, pred: Callable[[Cycle], bool], timeout_s: float,
                   command: JoystickCommand | None = None) -> Cycle:

@@ -201,8 +201,25 @@ def test_stroke_cap_slows_a_rod_moving_into_its_end_stop_only():
     ext[1] = M.cylinders[1].stroke_m - coord.config.stroke_stop_margin_m - 0.005
     near_end = co.Pose(tuple(ext), pose.rod_velocity_m_s, pose.theta1, pose.theta2, pose.cgd_rad, pose.x_m,
                        pose.y_m, True)
-    assert coord.stroke_cap(near_end, (0.0, 0.2, 0.0)) == pytest.approx(0.005 / 0.12 / 0.2)
+    assert coord.stroke_cap(near_end, (0.0, 0.2, 0.0)) == pytest.approx(0.005 * 0.1 / 0.025 / 0.2)
     assert coord.stroke_cap(near_end, (0.0, -0.2, 0.0)) == 1.0
+
+
+def test_the_last_50_mm_of_a_stroke_are_approached_at_a_falling_speed():
+    coord = co.Coordinator(M)
+    cfg = coord.config
+    pose = pose_at(5.0)
+    stroke = M.cylinders[0].stroke_m
+    allowed = []
+    for to_end_mm in range(60, 0, -1):
+        ext = (stroke - to_end_mm / 1000, *pose.extension_m[1:])
+        p = co.Pose(ext, pose.rod_velocity_m_s, pose.theta1, pose.theta2, pose.cgd_rad, pose.x_m, pose.y_m, True)
+        allowed.append(0.2 * coord.stroke_cap(p, (0.2, 0.0, 0.0)))
+    last_50 = allowed[10:]
+    assert last_50[0] == pytest.approx(cfg.stroke_cushion_speed_m_s)       # 0.1 m/s where the cushion starts
+    assert all(b < a for a, b in zip(last_50[:25], last_50[1:26]))          # strictly falling to the margin
+    assert all(v == 0.0 for v in allowed[-25:])                               # nothing inside the stop margin
+    assert max(allowed[:10]) <= 0.2 and allowed[0] > allowed[10]             # the braking curve before it
 
 
 def test_pump_scaling_keeps_the_rod_velocity_ratio():

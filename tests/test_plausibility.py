@@ -30,7 +30,7 @@ def _gap_m(rig: Rig) -> float:
 
 def _first_fault(rig: Rig, seconds: float, command: JoystickCommand) -> float | None:
     """Run until the first FAULT cycle (its time) or for `seconds` (None)."""
-    for c in rig.run(seconds, command):
+    for c in rig.steps(seconds, command):
         if c.report.state == State.FAULT:
             return c.t
     return None
@@ -63,7 +63,7 @@ def test_a_frozen_sensor_during_slow_motion_is_caught(machine):
     assert t_fault - t0 < 0.25, t_fault - t0
     gap = _gap_m(rig)
     assert gap < 0.025, gap
-    xs = [rig.node.pose.cgd_x_m for _ in rig.run(15.0, SLOW)]
+    xs = [rig.node.pose.cgd_x_m for _ in rig.steps(15.0, SLOW)]
     assert rig.state == State.FAULT
     assert max(xs) <= MAX_REACH_M + 0.010
     print(f"frozen arm at 30 % stick: FAULT {1e3 * (t_fault - t0):.0f} ms after the freeze, true CGD "
@@ -169,7 +169,7 @@ def test_the_twin_rests_quiet_on_a_healthy_machine_with_its_model_mismatch(machi
     worst = 0.0
     for command, seconds in ((JoystickCommand(0.0, 1.0, {ENABLE: 1}), 14.0), (SLOW, 3.0),
                              (JoystickCommand(0.0, -1.0, {ENABLE: 1}), 14.0), (NEUTRAL, 1.0)):
-        for c in rig.run(seconds, command):
+        for c in rig.steps(seconds, command):
             assert c.report.state != State.FAULT, c.report.active_faults
             worst = max(worst, max(v.ratio for v in rig.core.twin_verdicts))
     assert worst < 0.8, worst

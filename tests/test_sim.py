@@ -604,20 +604,19 @@ def test_valve_controller_stays_neutral_after_timeout_until_a_zero_frame():
         f = db.encode_valve(0, spool, state, False, counter)
         return db.decode(f.arbitration_id, f.data)
 
-    ctrl = valves.ValveController()
-    ctrl = valves.receive(ctrl, 0.0, frame(500, 0))
-    ctrl, spools = valves.outputs(ctrl, 0.0)
-    assert spools[0] == 0, "power-up: a moving command before any spool-0 frame is not run"
-    ctrl = valves.receive(ctrl, 0.01, frame(0, 1))
-    ctrl = valves.receive(ctrl, 0.02, frame(500, 2))
-    ctrl, spools = valves.outputs(ctrl, 0.02)
-    assert spools[0] == 500
+    def rearmed_by_zero_frame(ctrl, t, counter, held, run, why):
+        """A moving command (held) at t is not run; after a spool-0 frame the next moving one (run) is."""
+        ctrl = valves.receive(ctrl, t, frame(held, counter))
+        ctrl, spools = valves.outputs(ctrl, t)
+        assert spools[0] == 0, why
+        ctrl = valves.receive(ctrl, t + 0.01, frame(0, counter + 1))
+        ctrl = valves.receive(ctrl, t + 0.02, frame(run, counter + 2))
+        ctrl, spools = valves.outputs(ctrl, t + 0.02)
+        assert spools[0] == run
+        return ctrl
+
+    ctrl = rearmed_by_zero_frame(valves.ValveController(), 0.0, 0, 500, 500,
+                                 "power-up: a moving command before any spool-0 frame is not run")
     ctrl, spools = valves.outputs(ctrl, 0.2)
     assert spools[0] == 0 and ctrl.timeouts[0] == 1
-    ctrl = valves.receive(ctrl, 0.21, frame(500, 3))
-    ctrl, spools = valves.outputs(ctrl, 0.21)
-    assert spools[0] == 0, "after a timeout the section waits for a spool-0 frame"
-    ctrl = valves.receive(ctrl, 0.22, frame(0, 4))
-    ctrl = valves.receive(ctrl, 0.23, frame(400, 5))
-    ctrl, spools = valves.outputs(ctrl, 0.23)
-    assert spools[0] == 400
+    rearmed_by_zero_frame(ctrl, 0.21, 3, 500, 400, "after a timeout the section waits for a spool-0 frame")

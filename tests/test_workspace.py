@@ -49,9 +49,9 @@ def test_no_stick_sequence_takes_the_cgd_out_of_the_workspace(start, diverter, m
     rig.run(0.3, ENABLED)
     assert rig.state == State.ACTIVE
     for x, y, seconds in sticks:
-        for cycle in rig.run(seconds, JoystickCommand(x, y, {ENABLE: 1})):
+        for _ in rig.steps(seconds, JoystickCommand(x, y, {ENABLE: 1})):
             _inside(rig)
-    for cycle in rig.run(1.5, ENABLED):
+    for _ in rig.steps(1.5, ENABLED):
         _inside(rig)
     assert rig.state == State.ACTIVE, rig.last.report.active_faults
 
@@ -63,5 +63,34 @@ def test_the_issues_cases_at_the_reach_limits(start, stick):
     rig = Rig(M, start_reach_m=start[0], start_height_m=start[1])
     rig.run(0.5, NEUTRAL)
     rig.run(0.3, ENABLED)
-    for _ in rig.run(6.0, JoystickCommand(stick[0], stick[1], {ENABLE: 1})):
+    for _ in rig.steps(6.0, JoystickCommand(stick[0], stick[1], {ENABLE: 1})):
         _inside(rig)
+
+
+@pytest.mark.parametrize("button, end", [("stand_extend", "out"), ("stand_retract", "in")])
+def test_a_rod_driven_into_its_end_stop_slows_over_the_last_50_mm(button, end):
+    """End-stop damping on the simulated machine (60 ms lag, gain mismatch): a held stand button runs the rod into
+    its end; over the last 50 mm the true rod speed falls with the distance left, it never exceeds the cushion's
+    line by more than the valve lag allows, and the rod stops at the stop margin, not on the end stop."""
+    cfg = GatewayConfig()
+    c = cfg.coordination
+    rig = Rig(M, config=cfg, start_reach_m=6.0, start_height_m=-0.56)
+    rig.run(0.5, NEUTRAL)
+    rig.run(0.2, JoystickCommand(0.0, 0.0, {cfg.buttons.mode_toggle: 1}))
+    rig.run(0.3, NEUTRAL)
+    rig.run(0.3, ENABLED)
+    stroke = M.cylinders[2].stroke_m
+    seen = []
+    for _ in rig.steps(12.0, JoystickCommand(0.0, 0.0, {ENABLE: 1, getattr(cfg.buttons, button): 1})):
+        e, v = rig.node.machine.extension_m[2], rig.node.machine.velocity_m_s[2]
+        seen.append((stroke - e if end == "out" else e, abs(v)))
+    cushion = [(d, v) for d, v in seen if d <= c.stroke_cushion_m]
+    assert len(cushion) > 50
+    lag_allowance = c.cushion_rate_1_s * c.stroke_cushion_speed_m_s * 0.06 + 0.005
+    for d, v in cushion:
+        assert v <= c.cushion_rate_1_s * max(d - c.stroke_stop_margin_m, 0.0) + lag_allowance, (d, v)
+    speeds = [v for _, v in cushion]
+    assert all(b <= a + 1e-4 for a, b in zip(speeds, speeds[1:]))
+    assert speeds[0] >= 3 * speeds[-1] or speeds[-1] < 1e-3
+    assert c.stroke_stop_margin_m - TOL_M <= seen[-1][0] <= c.stroke_stop_margin_m + TOL_M
+    assert rig.state == State.ACTIVE

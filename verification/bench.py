@@ -54,28 +54,47 @@ class SessionResult:
     """What one bench session measured (SI units) and the arrays behind its plots."""
 
     name: str
+    """The session, a key of SESSIONS."""
     scenario: str
+    """The sim scenario it ran (sim.scenarios)."""
     speed_mode: str
+    """"standard" or "diverter"."""
     duration_s: float
+    """Simulated time at the end: the operator's script done, or max_duration_s."""
     approach_time_s: float | None
+    """From the start of motion to max reach (coordinated: within ARRIVE_TOL_M; manual: 'arrived'); None: never."""
     predicted_time_s: float | None
+    """The kinematic layer's S-curve time for the same approach (predicted_approach_s); None off the approaches."""
     vertical_dev_max_m: float | None
+    """Largest |true CGD height - the approach line's| during the approach (from its start, if it never arrived)."""
     vertical_dev_rms_m: float | None
+    """RMS of that deviation."""
     peak_reach_m: float
+    """Largest true CGD reach x."""
     reach_cap_from_m: float | None
+    """The gateway's CGD x where its reach cap first acted; None if it never did."""
     peak_rod_velocity_m_s: dict[str, float]
+    """Per cylinder, the largest |rod velocity| of the simulated machine."""
     peak_rod_accel_m_s2: dict[str, float]
+    """Per cylinder, the largest |rod acceleration|: the velocity's gradient, averaged over 5 trace rows."""
     frames_gateway_rx: int
+    """Frames the gateway received."""
     frames_gateway_tx: int
+    """Frames the gateway sent."""
     frames_sim_rx: int
+    """Frames the simulated machine received."""
     frames_sim_tx: int
+    """Frames the simulated machine sent (after its fault injector)."""
     rejected: dict[str, int]
+    """The gateway's rejected frames by RejectReason name (reasons with none left out)."""
     faults: list[str]
     """Every fault that was active at any time in the session."""
     final_state: str
+    """The gateway's state at the end ('-' if it never ran a cycle)."""
     legs: list[dict[str, Any]] = field(default_factory=list)
     """Per straight leg of a job: time, deviation from its line, heading error, reach, stop distance."""
     trace: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    """The arrays behind the plots: the true CGD path, spools and extensions, the gateway's cap, state and flags."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly summary (no arrays)."""
@@ -311,14 +330,23 @@ def write_plots(results: list[SessionResult], out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    families: dict[str, list[SessionResult]] = {}
     for r in results:
-        ax.plot(r.trace["cgd_x_m"], r.trace["cgd_y_m"], label=r.name)
-    ax.set_xlabel("CGD reach x (m)")
-    ax.set_ylabel("CGD height y (m)")
-    ax.set_title("CGD path: coordinated approach against the manual-lever baseline")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
+        families.setdefault(job_of(r.scenario) or "approach", []).append(r)
+    cols = min(len(families), 2)
+    rows = (len(families) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(7 * cols, 3.6 * rows), squeeze=False)
+    for ax, (family, members) in zip(axes.flat, families.items()):
+        for r in members:
+            ax.plot(r.trace["cgd_x_m"], r.trace["cgd_y_m"], label=r.name,
+                    linestyle="--" if r.name.startswith("manual") else "-")
+        ax.set_xlabel("CGD reach x (m)")
+        ax.set_ylabel("CGD height y (m)")
+        ax.set_title(f"{family}: coordinated in both speed modes against the manual levers", fontsize=9)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[len(families):]:
+        ax.set_visible(False)
     p = out_dir / "bench_cgd_path.png"
     fig.tight_layout()
     fig.savefig(p, dpi=110)

@@ -86,12 +86,19 @@ class RecoveringOperator:
     """
 
     max_reach_m: float = 8.0
+    """The push forward goes until within arrive_tol_m of this (or stopped near it)."""
     return_x_m: float = 3.8
+    """The way back ends within return_tol_m of this."""
     neutral_s: float = 0.3
+    """At neutral this long, and READY on the display, before enable is pressed."""
     enable_settle_s: float = 0.2
+    """Enable held at neutral this long before pushing; after a resume press, the wait for ACTIVE."""
     hold_s: float = 0.5
+    """At the far end, enable held at neutral this long before the way back."""
     release_s: float = 0.3
+    """How long each release lasts (hands off, after an ack press, after a let-go) before the next step."""
     ack_s: float = 0.15
+    """The acknowledging enable press at neutral (FAULT -> READY) lasts this long."""
     resume_s: float | None = RESUME_S
     """After a recovery push forward this long then 'done'; None: go back home and rest (cycling)."""
     cycle: bool = False
@@ -101,12 +108,19 @@ class RecoveringOperator:
     startup_deflected_s: float = 0.0
     """Hold the stick forward with enable pressed from t = 0 this long (not at neutral at start-up)."""
     arrive_tol_m: float = 0.02
+    """Within this of max_reach_m the push forward is done."""
     near_reach_m: float = 0.5
+    """Standing still closer than this to max reach also ends the push."""
     return_tol_m: float = 0.05
+    """Within this of return_x_m the CGD is home: the back_home mark."""
     stop_distance_m: float = 0.005
+    """The CGD staying within this of where it was counts as standing still (the stop detector)."""
     stop_window_s: float = 0.3
+    """Standing still this long ends a push near max reach, or the way back away from it."""
     move_timeout_s: float = 40.0
+    """Each way, forward or back, ends after this long whatever the CGD does."""
     enable_button: int = 1
+    """The BJM1 button that is enable (the gateway's default, ButtonConfig.enable)."""
 
     def start(self) -> OperatorState:
         first = "startup_deflected" if self.startup_deflected_s > 0.0 else "neutral"

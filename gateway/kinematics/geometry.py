@@ -84,10 +84,15 @@ class Hydraulics:
     """Pump and valve data for the flow checks and the valve characteristic."""
 
     pump_flow_l_min: float
+    """The standard pump's flow: what the three sections may draw together in the standard speed mode."""
     diverter_flow_l_min: float
+    """Flow the diverter adds in the diverter speed mode."""
     pressure_mpa: float
+    """Working pressure, for the ideal force F = p A; read from the machine file, not used by a check yet."""
     valve_flow_l_min: float
+    """One valve section's flow at full spool (all three sections alike, gateway.valve.machine_valves)."""
     valve_deadband_permille: float
+    """Spool travel (per mille, 0..1000) before a section passes any flow."""
 
     def pump_capacity_l_min(self, diverter: bool) -> float:
         """Pump flow available to the cylinders, with the diverter's flow added when it is on."""
@@ -99,12 +104,20 @@ class ModeLimits:
     """Thresholds of block 5 (unfavourable modes); each one is a rule with its own flag."""
 
     rod_accel_limit_m_s2: tuple[float, float, float]
+    """Per cylinder (boom, arm, stand): a rod acceleration above this is ROD_ACCEL; the coordinator's cap keeps
+    the velocity-induced part below it."""
     rod_jerk_limit_m_s3: tuple[float, float, float]
+    """Per cylinder: a rod jerk above this is ROD_JERK."""
     reach_margin_m: float
+    """Within this of a reach limit and moving toward it: MAX_REACH / MIN_REACH."""
     stroke_margin_m: float
+    """Within this of an end stop and moving toward it: STROKE_END (the machine file gives stroke_margin_mm)."""
     singularity_condition: float
+    """Jacobian condition number above which SINGULARITY is flagged; the coordinator's slow-down reaches 0 here."""
     velocity_ratio_tolerance_rad: float
+    """Largest angle between the required and the measured rod-velocity directions (file: _deg): VELOCITY_RATIO."""
     velocity_ratio_min_speed_m_s: float
+    """That angle is judged only while both the required and the measured rod speeds are above this."""
 
 
 @dataclass(frozen=True)

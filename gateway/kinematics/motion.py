@@ -85,6 +85,13 @@ def _scurve_ramp(v: float, accel: float, jerk: float) -> tuple[float, float]:
     return peak, 2.0 * peak / jerk
 
 
+def stop_from(speed_m_s: float, decel_m_s2: float, jerk_m_s3: float) -> tuple[float, float]:
+    """Time (s) and distance (m) of a jerk-limited stop from speed_m_s: the controlled stop's stated figures."""
+    _positive(speed_m_s, "speed")
+    duration = _scurve_ramp(speed_m_s, _positive(decel_m_s2, "deceleration"), _positive(jerk_m_s3, "jerk"))[1]
+    return duration, speed_m_s * duration / 2.0
+
+
 def scurve(distance_m: float, speed_m_s: float, accel_m_s2: float, jerk_m_s3: float,
            decel_m_s2: float | None = None) -> Profile:
     """Seven-segment jerk-limited profile; the cruise speed drops below V if the path is too short for it.
