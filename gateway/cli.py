@@ -274,6 +274,30 @@ def version_text(machine_file: str | None = None) -> str:
             f"machine file {name} sha256 {hashlib.sha256(data).hexdigest()[:16]}")
 
 
+def _check_link(bus: Any, bus_cfg: Any) -> None:
+    """On SocketCAN, the kernel's bit rate and controller state against the config (gateway.link); the bus is
+    shut down (nothing sent) when the link is refused."""
+    from . import link
+
+    if type(bus).__name__ != "SocketcanBus":         # the interface python-can opened, whatever the config said
+        return
+    log = logging.getLogger("gateway")
+    try:
+        state = link.read_link(bus_cfg.channel or "can0")
+        if state is None:
+            log.info("CAN link %s: bit rate and state not checked (no `ip` to ask)", bus_cfg.channel)
+            return
+        warning = link.check(state, bus_cfg.bitrate)
+    except Exception:
+        bus.shutdown()
+        raise
+    if warning:
+        log.warning("%s", warning)
+    else:
+        log.info("CAN link %s: %s, %s bit/s, sample point %s", state.channel, state.state or state.kind,
+                 state.bitrate or "no bit timing", state.sample_point or "-")
+
+
 def run_run(args: argparse.Namespace) -> int:
     """`gateway run`: load and check everything first (nothing is sent on a bad input), then loop."""
     import signal
@@ -287,6 +311,7 @@ def run_run(args: argparse.Namespace) -> int:
     core = GatewayCore(cfg, machine)
     log = runtime.FrameLog(args.log, channel=bus_cfg.channel or "can0") if args.log else None
     bus = runtime.open_bus(bus_cfg)
+    _check_link(bus, bus_cfg)
     stop = {"now": False}
 
     def _stop(signum: int, frame: Any) -> None:

@@ -34,6 +34,12 @@ from .kinematics.geometry import Machine
 LOG = logging.getLogger("gateway")
 REJECT_LOG_INTERVAL_S = 1.0
 """Each reject reason is logged at most once per this interval, with the running count (never silently)."""
+STATE_LOG_BURST = 5
+"""State and fault-set changes logged back to back before the budget below applies (a normal fault, its
+acknowledgement and recovery fit in it)."""
+STATE_LOG_INTERVAL_S = 1.0
+"""After a burst, at most one state line per this interval; the changes skipped are counted in the next line,
+which always shows the state as it is then (a flapping input cannot flood the journal)."""
 REJECTED_KEPT = 256
 """How many of the latest rejected frames the core keeps for inspection (bounded: no growth under a flood)."""
 JOYSTICK_ERROR_RAW = 1022
@@ -79,7 +85,7 @@ def _all_finite(command: co.Command, pose: co.Pose | None, out: co.Output | None
         values += [*pose.extension_m, *pose.rod_velocity_m_s, pose.x_m, pose.y_m, pose.cgd_rad]
     if out is not None:
         values += [*out.spool_permille, *out.rod_velocity_m_s, *out.cgd_velocity_m_s]
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))
 
 
 def _joystick_condition(d: JoystickFrame, watched_buttons: tuple[int, ...]) -> tuple[bool, bool]:
@@ -101,6 +107,29 @@ class _JoystickSeen:
     at_s: float | None = None
     error: bool = False
     not_available: bool = False
+
+
+@dataclass
+class _StateLog:
+    """The state-change log's budget: a burst of STATE_LOG_BURST lines, then one per STATE_LOG_INTERVAL_S."""
+
+    tokens: float = STATE_LOG_BURST
+    last_s: float | None = None
+    skipped: int = 0
+
+    def due(self, now_s: float, changed: bool) -> int | None:
+        """None: log nothing now; else log the current state, with this many changes skipped before it."""
+        if self.last_s is not None:
+            self.tokens = min(STATE_LOG_BURST, self.tokens + max(now_s - self.last_s, 0.0) / STATE_LOG_INTERVAL_S)
+        self.last_s = now_s
+        if not changed and not self.skipped:
+            return None
+        if self.tokens < 1.0:
+            self.skipped += int(changed)
+            return None
+        self.tokens -= 1.0
+        skipped, self.skipped = self.skipped - (0 if changed else 1), 0
+        return max(skipped, 0)
 
 
 @dataclass
@@ -151,6 +180,7 @@ class GatewayCore:
         self.pending_tp: deque[tuple[float, Frame]] = deque()
         self.rejected_log: deque[tuple[float, Rejected]] = deque(maxlen=REJECTED_KEPT)
         self._reject_logged_s: dict[RejectReason, float] = {}
+        self._state_log = _StateLog()
         self.frames_received = 0
         self.clock_steps_back = 0
         """Cycles whose time lay before the previous cycle's (each one a CLOCK fault)."""
@@ -329,11 +359,15 @@ class GatewayCore:
         self.co_state = new_co if applied is not None else co.reset(self.co_state)
         self.commanded_rods = tuple(applied.rod_velocity_m_s) if applied is not None else (0.0,) * len(ACTUATORS)
         state = decision.state
-        if self.report is None or state != self.report.state or decision.active_faults != self.report.active_faults:
+        changed = (self.report is None or state != self.report.state
+                   or decision.active_faults != self.report.active_faults)
+        skipped = self._state_log.due(now_s, changed)
+        if skipped is not None:
             faults = ", ".join(f"{f.name} (SPN {f.spn} FMI {f.fmi})" for f in sorted(decision.active_faults,
                                                                                     key=lambda f: f.spn))
-            LOG.log(logging.WARNING if decision.active_faults else logging.INFO, "t=%.3f s state %s, faults: %s",
-                    now_s, state.name, faults or "none")
+            LOG.log(logging.WARNING if decision.active_faults else logging.INFO, "t=%.3f s state %s, faults: %s%s",
+                    now_s, state.name, faults or "none",
+                    f" ({skipped} changes before this one not logged)" if skipped else "")
         if applied is None:
             cap, flags, rec, caps, cgd_v = 0.0, 0, int(decision.recommendation), {}, (0.0, 0.0)
         else:

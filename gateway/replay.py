@@ -94,9 +94,14 @@ def replay(core: GatewayCore, cycles: Sequence[Cycle], only_ids: frozenset[int] 
     return result
 
 
+TIMESTAMP_DECIMALS = 6
+"""Timestamps are read at the microsecond, the resolution of the gateway's own candump log: a BLF copy stores
+nanoseconds and reads 2.109999999 s back for 2.11 s, which would move a frame due at 2.11 s into the next cycle."""
+
+
 def read_log(path: str) -> list[LoggedFrame]:
     """Every frame of a python-can log file (its format from the suffix)."""
     import can
 
-    return [(m.timestamp, m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_rx)
+    return [(round(m.timestamp, TIMESTAMP_DECIMALS), m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_rx)
             for m in can.LogReader(path) if not (m.is_error_frame or m.is_remote_frame)]

@@ -279,6 +279,22 @@ def test_replay_of_a_bench_log_is_identical_and_another_config_shows_where_it_pa
     assert code == 1 and "first difference: cycle " in out and "recorded 0CFF" in out, out
 
 
+@pytest.mark.parametrize("suffix", ["asc", "blf"])
+def test_replay_of_the_same_log_as_asc_or_blf_is_identical(capsys, bench_log, tmp_path, suffix):
+    """The log converted by python-can's own writers (Vector ASC, BLF with its nanosecond timestamps) replays
+    cycle for cycle like the candump original."""
+    import can
+
+    copy = tmp_path / f"session.{suffix}"
+    with can.Logger(str(copy)) as writer:
+        for msg in can.LogReader(str(bench_log)):
+            writer.on_message_received(msg)
+    capsys.readouterr()
+    code, out, err = main(capsys, "replay", str(copy))
+    cycles = int(out.split(" cycles")[0].split()[-1])
+    assert code == 0 and cycles > 2000 and f"{cycles} cycles, {cycles} identical" in out, out + err
+
+
 def test_replay_of_something_that_is_not_a_gateway_log_is_a_clear_error(capsys, tmp_path):
     empty = tmp_path / "frames.log"
     empty.write_text("(0.000000) vcan0 0CFF1030#D54BFCFFFFFFF0B3 R\n", encoding="utf-8")

@@ -1,0 +1,38 @@
+"""The state-change log is rate-limited (issue 14): a flapping input cannot flood the journal, and the line
+after a quiet spell always shows the state as it is, with the count of changes not logged."""
+
+from __future__ import annotations
+
+import logging
+
+from gateway.core import STATE_LOG_BURST, STATE_LOG_INTERVAL_S, _StateLog
+from gateway.kinematics import load_machine
+
+from gateway_helpers import ENABLED, NEUTRAL, Rig
+
+
+def test_the_budget_is_a_burst_then_one_line_per_interval_and_the_last_state_is_logged():
+    log = _StateLog()
+    lines = [log.due(k * 0.01, True) for k in range(300)]                 # a change every cycle for 3 s
+    logged = [k for k, v in enumerate(lines) if v is not None]
+    assert len(logged) <= STATE_LOG_BURST + 3 / STATE_LOG_INTERVAL_S + 1
+    assert logged[:STATE_LOG_BURST] == list(range(STATE_LOG_BURST))
+    assert sum(v for v in lines if v) + len(logged) + log.skipped == 300      # every change accounted for
+    quiet = [log.due(3.0 + k * 0.01, False) for k in range(200)]          # then nothing changes
+    shown = [v for v in quiet if v is not None]
+    assert len(shown) == 1 and shown[0] >= 0                              # the final state gets its line
+    assert log.skipped == 0 and all(v is None for v in quiet[quiet.index(shown[0]) + 1:])
+
+
+def test_a_flapping_enable_on_the_rig_logs_a_bounded_number_of_lines(caplog):
+    rig = Rig(load_machine())
+    rig.to_ready()
+    caplog.set_level(logging.INFO, logger="gateway")
+    caplog.clear()
+    for _ in range(100):                                                  # 4 s of enable pressed/released
+        rig.run(0.02, ENABLED)
+        rig.run(0.02, NEUTRAL)
+    lines = [r.getMessage() for r in caplog.records if " state " in r.getMessage()]
+    assert 100 <= sum(1 for c, p in zip(rig.history[1:], rig.history) if c.report.state != p.report.state)
+    assert len(lines) <= STATE_LOG_BURST + 4 / STATE_LOG_INTERVAL_S + 1, len(lines)
+    assert any("not logged" in line for line in lines)
