@@ -293,9 +293,11 @@ def _check_link(bus: Any, bus_cfg: Any) -> None:
         raise
     if warning:
         log.warning("%s", warning)
+    elif state.bitrate is None:
+        log.info("CAN link %s: %s without bit timing, nothing to check", state.channel, state.kind)
     else:
-        log.info("CAN link %s: %s, %s bit/s, sample point %s", state.channel, state.state or state.kind,
-                 state.bitrate or "no bit timing", state.sample_point or "-")
+        log.info("CAN link %s: %s, %d bit/s, sample point %s", state.channel, state.state, state.bitrate,
+                 state.sample_point)
 
 
 def run_run(args: argparse.Namespace) -> int:

@@ -279,6 +279,21 @@ def test_replay_of_a_bench_log_is_identical_and_another_config_shows_where_it_pa
     assert code == 1 and "first difference: cycle " in out and "recorded 0CFF" in out, out
 
 
+@pytest.mark.parametrize("session", ["approach-diverter", "manual-diagonal", "square-standard"])
+def test_replay_of_other_bench_sessions_is_identical(capsys, tmp_path, session):
+    """Each kind of session (the diverter mode, a long manual job of 11,000 cycles, a coordinated job) replays
+    cycle for cycle; manual-diagonal differed in one cycle before the rig's clock was kept at the log's
+    microsecond (a time 1 ulp off flipped a flag's threshold)."""
+    from verification.bench import SESSIONS
+
+    assert cli.main(["bench", "--session", session, "--no-plots", "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    code, out, err = main(capsys, "replay", str(tmp_path / f"bench_{session}.log"), "--speed-mode",
+                          SESSIONS[session][1])
+    cycles = int(out.split(" cycles")[0].split()[-1])
+    assert code == 0 and f"{cycles} cycles, {cycles} identical" in out, out + err
+
+
 @pytest.mark.parametrize("suffix", ["asc", "blf"])
 def test_replay_of_the_same_log_as_asc_or_blf_is_identical(capsys, bench_log, tmp_path, suffix):
     """The log converted by python-can's own writers (Vector ASC, BLF with its nanosecond timestamps) replays

@@ -92,8 +92,9 @@ class Lockstep:
 
     @property
     def t(self) -> float:
-        """The current tick's time (s)."""
-        return self.tick * self.sim_step_s
+        """The current tick's time (s), at the microsecond: the frame log's resolution, so that a replay of the
+        log gives the core exactly the times it had (tick x step can be 1 ulp off the logged decimal)."""
+        return round(self.tick * self.sim_step_s, 6)
 
     @property
     def gateway_due(self) -> bool:

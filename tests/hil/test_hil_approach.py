@@ -61,7 +61,7 @@ def approach(vcan_channel, tmp_path_factory):
             "bench": bench, "workdir": workdir, "wall_s": timer.elapsed(),
             "summary": sim_summary(sim), "trace": dict(np.load(workdir / "sim.npz")),
             "loop": gateway_loop_figures(gw), "dump": read_candump(dump.out_path), "tx": tx, "rx": rx,
-            "dump_path": dump.out_path, "vcpu_free": free,
+            "dump_path": dump.out_path, "vcpu_free": free, "gateway_stderr": gw.stderr(),
         }
     finally:
         bench.close()
@@ -199,3 +199,11 @@ def test_periods_hold(approach, figures):
         share = res[f"{name}_within_{BCM_TOL_MS:g}ms"]
         assert share >= BCM_MIN_SHARE, (f"{name}: only {share:.1%} of the kernel-timed periods within "
                                         f"{BCM_TOL_MS} ms of {period} ms", res)
+
+
+def test_gateway_run_checked_the_link_on_socketcan(approach, vcan_channel):
+    """The bring-up check (gateway.link) ran on the real SocketCAN interface: a vcan has no bit timing, or the
+    guest has no `ip` to ask; either way it said so and went on."""
+    err = approach["gateway_stderr"]
+    assert f"CAN link {vcan_channel}:" in err, err[-2000:]
+    assert "without bit timing" in err or "not checked" in err, err[-2000:]
