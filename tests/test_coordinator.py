@@ -237,11 +237,11 @@ def test_pump_scaling_keeps_the_rod_velocity_ratio():
 def test_path_hold_pushes_back_toward_the_latched_line():
     coord = co.Coordinator(M)
     state = co.CoordinatorState(vx_m_s=0.39, line=co.Line(5.0, Y, 1.0, 0.0))
-    low = pose_at(6.0, Y - 0.01)
+    low = pose_at(6.0, Y - 0.004)
     _, out = coord.coordinated(state, low, co.Command(0.0, 1.0), 0.01, False)
     cfg = coord.config
     assert out.cgd_velocity_m_s[1] == pytest.approx((cfg.path_hold_gain_1_s + cfg.path_hold_integral_1_s2 * 0.01)
-                                                    * 0.01, rel=1e-6)
+                                                    * 0.004, rel=1e-6)
 
 
 def test_path_hold_integral_removes_a_steady_offset_and_is_clamped():
@@ -259,12 +259,12 @@ def test_path_hold_works_on_a_line_in_any_direction():
     coord = co.Coordinator(M)
     u = (math.cos(math.radians(30)), math.sin(math.radians(30)))
     state = co.CoordinatorState(vx_m_s=0.39 * u[0], vy_m_s=0.39 * u[1], line=co.Line(5.0, Y, *u))
-    off = pose_at(5.5 + 0.01 * u[1], Y + 0.5 * u[1] / u[0] - 0.01 * u[0])      # 10 mm right of the line
+    off = pose_at(5.5 + 0.004 * u[1], Y + 0.5 * u[1] / u[0] - 0.004 * u[0])      # 4 mm right of the line
     _, out = coord.coordinated(state, off, co.Command(u[1], u[0]), 0.01, False)
     vx, vy = out.cgd_velocity_m_s
     perp = -vx * u[1] + vy * u[0]
     cfg = coord.config
-    assert perp == pytest.approx((cfg.path_hold_gain_1_s + cfg.path_hold_integral_1_s2 * 0.01) * 0.01, rel=1e-3)
+    assert perp == pytest.approx((cfg.path_hold_gain_1_s + cfg.path_hold_integral_1_s2 * 0.01) * 0.004, rel=1e-3)
 
 
 def test_stand_holds_the_cgd_attitude_in_coordinated_motion():
