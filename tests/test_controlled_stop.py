@@ -26,6 +26,9 @@ the S-curve's."""
 CORRECTION_PERMILLE = 40.0
 """The path hold's and attitude hold's last correction, dropped when the CGD is at rest: under 40 per mille of
 spool beyond the deadband (36 seen), about 10 mm/s of rod; an abrupt stop from full speed steps 300..800."""
+CRUISE_STEP_PERMILLE = 15.0
+"""At steady full speed a spool moves at most this per cycle (3..9 per mille seen): the path and attitude holds
+correct without chattering the valves (a sideways-speed feedback tried once stepped them by 30..127)."""
 STOPPED_M_S = 0.005
 """Slower than this the CGD counts as stopped (the valve lag's exponential tail goes on below it)."""
 CASES = [((0.0, 1.0), (4.2, -0.56)), ((0.0, -1.0), (7.6, -0.56)), ((1.0, 0.0), (6.0, -1.2)),
@@ -45,7 +48,8 @@ def test_letting_go_at_full_speed_stops_within_the_stated_distance_without_a_spo
     rig = Rig(M, config=cfg, start_reach_m=start[0], start_height_m=start[1])
     rig.run(0.5, NEUTRAL)
     rig.run(0.3, ENABLED)
-    rig.run(2.0, JoystickCommand(stick[0], stick[1], {ENABLE: 1}))
+    rig.run(1.0, JoystickCommand(stick[0], stick[1], {ENABLE: 1}))
+    cruise = [_flow_part(valve_spools(rig.db, cyc.sent)) for cyc in rig.steps(1.0)]
     begin = rig.node.pose
     rig.run(0.2)
     before = rig.node.pose
@@ -77,3 +81,5 @@ def test_letting_go_at_full_speed_stops_within_the_stated_distance_without_a_spo
             bound = abs(release[i]) * c.stop_accel_m_s2 * 0.01 / v0 * 1.5 + CORRECTION_PERMILLE
             assert abs(cur[i] - prev[i]) <= bound, (i, prev, cur, release)
     assert flows[-1] == [0.0, 0.0, 0.0]
+    chatter = max(abs(b - a) for prev, cur in zip(cruise, cruise[1:]) for a, b in zip(prev, cur))
+    assert chatter <= CRUISE_STEP_PERMILLE, chatter                       # no chatter while cruising
