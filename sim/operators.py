@@ -435,13 +435,17 @@ class LegsOperator:
     stop_distance_m: float = 0.002
     stop_window_s: float = 0.3
     arrive_tol_m: float = 0.01
-    manual_arrive_tol_m: float = 0.03
-    """A person with levers calls a leg done within this of its end (as seen, reaction_s late)."""
+    manual_arrive_tol_m: float = 0.05
+    """A person with levers calls a leg done within this of its end (as seen, reaction_s late); at 3 cm the
+    scripted person circled the end point for the 40 s leg timeout on 5 of 19 legs."""
     leg_timeout_s: float = 40.0
     reaction_s: float = 0.3
     lever_step: float = 0.1
     lever_rate_per_s: float = 4.0
     slow_zone_m: float = 0.3
+    min_deflection: float = 0.15
+    """The smallest lever deflection a person uses near a leg's end (inside slow_zone_m the levers ease off
+    toward it; 0.3 overshot by more than the arrival tolerance, seen 0.3 s late)."""
     attitude_tol_rad: float = math.radians(8.0)
     attitude_settle_rad: float = math.radians(2.0)
     buttons: ButtonConfig = ButtonConfig()
@@ -530,7 +534,7 @@ class LegsOperator:
         boom = (ex * arm_j[1] - ey * arm_j[0]) / det
         arm = (boom_j[0] * ey - boom_j[1] * ex) / det
         big = max(abs(boom), abs(arm)) or 1.0
-        gain = leg.deflection * min(1.0, max(0.3, dist / self.slow_zone_m))
+        gain = leg.deflection * min(1.0, max(self.min_deflection, dist / self.slow_zone_m))
         boom_t = round(boom / big * gain / self.lever_step) * self.lever_step
         arm_t = round(arm / big * gain / self.lever_step) * self.lever_step
         arm_now, boom_now = extra["lever"]
