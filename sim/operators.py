@@ -437,7 +437,7 @@ class LegsOperator:
     arrive_tol_m: float = 0.01
     manual_arrive_tol_m: float = 0.05
     """A person with levers calls a leg done within this of its end (as seen, reaction_s late); at 3 cm the
-    scripted person circled the end point for the 40 s leg timeout on 5 of 19 legs."""
+    scripted person circled the end point for the 40 s leg timeout on 4 of 19 legs."""
     leg_timeout_s: float = 40.0
     reaction_s: float = 0.3
     lever_step: float = 0.1
