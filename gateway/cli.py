@@ -99,7 +99,72 @@ def add_analyze_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON (and nothing else) on stdout")
     p.add_argument("--diverter", action=argparse.BooleanOptionalAction, default=None,
                    help=f"add the diverter's flow to the pump (default: on above {an.DIVERTER_SPEED_M_S} m/s)")
+    p.add_argument("--map", action="store_true",
+                   help="the parametric study: the whole workspace grid x --speeds x --directions (CSV with --csv, "
+                        "heat maps PATH_<kind>_<speed>.png with --plot)")
+    p.add_argument("--grid", type=_grid, default=None, metavar="NXxNY", help="--map grid (default 100x60)")
+    p.add_argument("--speeds", type=_speeds, default=None, metavar="V,V", help="--map CGD speeds, m/s (default 0.39,0.67)")
+    p.add_argument("--directions", type=int, default=None, metavar="N",
+                   help="--map directions of motion, evenly from 0 = toward the tree (default 8)")
     return p
+
+
+def _grid(text: str) -> tuple[int, int]:
+    """argparse type: NXxNY, each 2..2000."""
+    parts = text.lower().split("x")
+    try:
+        nx, ny = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be NXxNY, e.g. 100x60, got {text!r}") from None
+    if not (2 <= nx <= 2000 and 2 <= ny <= 2000):
+        raise argparse.ArgumentTypeError(f"each side must be 2..2000, got {text!r}")
+    return nx, ny
+
+
+def _speeds(text: str) -> tuple[float, ...]:
+    """argparse type: comma-separated positive speeds."""
+    return tuple(_positive(t) for t in text.split(","))
+
+
+def run_analyze_map(args: argparse.Namespace, machine: Any) -> int:
+    """`gateway analyze --map`: the workspace map, its summary (text or JSON), CSV and heat maps."""
+    from . import analyze_map as am
+
+    path_options = {"--from": args.from_m, "--to": args.to_m, "--height": args.height_m, "--from-xy": args.from_xy,
+                    "--to-xy": args.to_xy, "--accel": args.accel_m_s2, "--jerk": args.jerk_m_s3,
+                    "--samples": args.samples, "--dt": args.dt_s}
+    given = [k for k, v in path_options.items() if v is not None] + (["--profile"] if args.profile != "steady" else [])
+    if given:
+        raise UsageError(f"{', '.join(given)}: a path option, not one of --map's (--grid, --speeds, --directions)")
+    if args.directions is not None and not 1 <= args.directions <= 72:
+        raise UsageError(f"--directions {args.directions}: must be 1..72")
+    nx, ny = args.grid or am.DEFAULT_GRID
+    speeds = args.speeds or am.DEFAULT_SPEEDS
+    directions = args.directions or am.DEFAULT_DIRECTIONS
+    if nx * ny * len(speeds) * directions > am.MAX_POINTS:
+        raise UsageError(f"--grid {nx}x{ny} x {len(speeds)} speeds x {directions} directions is more than "
+                         f"{am.MAX_POINTS} evaluations")
+    started = time.perf_counter()
+    result = am.analyze_map(machine, am.MapRequest(nx, ny, tuple(speeds), directions, args.diverter))
+    outputs: dict[str, Any] = {}
+    if args.csv:
+        outputs["csv"] = args.csv
+        outputs["csv_rows"] = _write("--csv", args.csv, lambda: am.write_csv(result, args.csv))
+    if args.plot:
+        outputs["plots"] = [str(p) for p in _write("--plot", args.plot, lambda: am.write_plots(result, args.plot))]
+    outputs["total_s"] = time.perf_counter() - started
+    if args.json:
+        doc = am.summary(result)
+        doc["outputs"] = outputs
+        print(json.dumps(doc, indent=2, allow_nan=False))
+    else:
+        print(am.format_summary(result))
+        if args.csv:
+            print(f"\nwrote {args.csv}: {outputs['csv_rows']} rows x {len(am.CSV_COLUMNS)} columns")
+        for p in outputs.get("plots", []):
+            print(f"wrote {p}")
+        print(f"total {outputs['total_s']:.2f} s (evaluation {result.elapsed_s:.2f} s)")
+    return 0
 
 
 def analyze_request(args: argparse.Namespace, machine: Any) -> an.Request:
@@ -147,6 +212,10 @@ def run_analyze(args: argparse.Namespace) -> int:
     _check_output("--csv", args.csv)
     _check_output("--plot", args.plot, ".png")
     machine = load_machine(args.geometry)
+    if args.map:
+        return run_analyze_map(args, machine)
+    if args.grid or args.speeds or args.directions is not None:
+        raise UsageError("--grid, --speeds and --directions need --map")
     result = an.analyze(machine, analyze_request(args, machine))
     outputs: dict[str, Any] = {}
     if args.csv:
@@ -202,6 +271,10 @@ def _checked_setup(args: argparse.Namespace) -> tuple[Any, Any]:
     cfg = load_config(args.config)
     if args.speed_mode:
         cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
+    if getattr(args, "calibration", None):
+        from .config import with_calibration
+
+        cfg = with_calibration(cfg, args.calibration)
     machine = load_machine(args.geometry or cfg.machine_file)
     problem = config_problem(cfg, machine)
     if problem is not None:
@@ -218,6 +291,7 @@ def add_run_parser(subparsers: Any) -> argparse.ArgumentParser:
     _bus_options(p)
     p.add_argument("--geometry", metavar="FILE", help="machine file (TOML; overrides machine_file in the config)")
     p.add_argument("--speed-mode", choices=("standard", "diverter"), help="override the config's speed_mode")
+    _calibration_option(p)
     p.add_argument("--log", metavar="FILE", help="record every frame in and out (.log candump text, .blf, .asc)")
     p.add_argument("--duration", type=_positive, metavar="S", help="stop after this many seconds")
     p.add_argument("--quiet", action="store_true", help="no status line on stderr")
@@ -378,21 +452,53 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-log", action="store_true", help="do not write frame logs")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout (progress on stderr)")
+    _calibration_option(p)
+    p.add_argument("--twin", nargs="?", type=int, const=TWIN_DEFAULT_PORT, metavar="PORT",
+                   help="serve the live twin view on 127.0.0.1:PORT (default %(const)s) while the bench runs, in "
+                        "real time (implies --clock real)")
     return p
+
+
+def _calibration_option(p: argparse.ArgumentParser) -> None:
+    """--calibration FILE: the valves as `gateway calibrate` identified them (overrides calibration_file)."""
+    p.add_argument("--calibration", metavar="FILE",
+                   help="calibration file from `gateway calibrate` (TOML; overrides the config's calibration_file)")
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
     """`gateway bench`."""
-    from verification.bench import SESSIONS, run_bench
+    from verification.bench import ALL_SESSIONS, SESSIONS, run_bench
 
     for name in args.sessions or ():
-        if name not in SESSIONS:
-            raise UsageError(f"--session {name}: no such session (choose from {', '.join(SESSIONS)})")
+        if name not in ALL_SESSIONS:
+            raise UsageError(f"--session {name}: no such session (choose from {', '.join(ALL_SESSIONS)})")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: is not a directory")
-    return run_bench(args.sessions or list(SESSIONS), out_dir=out, clock=args.clock, log=not args.no_log,
-                     plots=not args.no_plots, as_json=args.json, seed=args.seed, machine_file=args.geometry)
+    calibration = None
+    if args.calibration:
+        from .calibration import load_calibration, twin_problem
+        from .plausibility import TwinConfig
+
+        calibration = load_calibration(args.calibration)
+        twin = TwinConfig()
+        problem = twin_problem(calibration, twin.gain_tolerance, twin.deadband_tolerance_permille,
+                               load_machine(args.geometry))
+        if problem is not None:
+            raise problem
+    viewer = None
+    if args.twin is not None:
+        from .twin_view.app import start_bench_viewer
+
+        viewer = start_bench_viewer(args)           # serves the view; the bench runs on the real clock
+    try:
+        return run_bench(args.sessions or list(SESSIONS), out_dir=out, clock="real" if viewer else args.clock,
+                         log=not args.no_log, plots=not args.no_plots, as_json=args.json, seed=args.seed,
+                         machine_file=args.geometry, calibration=calibration,
+                         tap=None if viewer is None else viewer.source)
+    finally:
+        if viewer is not None:
+            viewer.stop()
 
 
 def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -407,6 +513,7 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE", help="gateway config (TOML) to replay with")
     p.add_argument("--geometry", metavar="FILE", help="machine file (TOML) to replay with")
     p.add_argument("--speed-mode", choices=("standard", "diverter"), help="override the config's speed_mode")
+    _calibration_option(p)
     p.add_argument("--setpoints-only", action="store_true",
                    help="compare the valve setpoints alone (a SocketCAN log, whose periodic frames the kernel sent)")
     return p
@@ -491,12 +598,182 @@ def run_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+TWIN_DEFAULT_PORT = 8019
+"""The twin view's port unless --port (or bench --twin PORT) says otherwise."""
+
+
+def add_twin_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway twin`: the read-only live web view of the crane (its package is imported only to run)."""
+    p = subparsers.add_parser(
+        "twin", help="live web view of the crane from the bus or a recorded log (never sends)",
+        description="Serve a live web view of the crane: a to-scale side view from the machine file and the rod "
+                    "extensions, the workspace and reach limits, the CGD trail and held line, the gateway's pose "
+                    "beside the sensors', state, mode, caps, flags, the cab's advice, active DTCs with their text "
+                    "and recovery, live plots; JSON at /api/state, server-sent events at /api/events. Follows a "
+                    "bus (any python-can interface, read only) or plays a log (--replay).")
+    _bus_options(p)
+    p.add_argument("--geometry", metavar="FILE", help="machine file (TOML; overrides machine_file in the config)")
+    p.add_argument("--replay", metavar="LOG", help="play this frame log (candump -L text, .asc, .blf) instead of a bus")
+    p.add_argument("--speed", type=_positive, default=1.0, metavar="X",
+                   help="replay at X times the log's pace (default %(default)s; the page can change it)")
+    p.add_argument("--start", type=_finite, default=0.0, metavar="S", help="replay from S seconds into the log")
+    p.add_argument("--paused", action="store_true", help="start the replay paused (play from the page)")
+    p.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+                   help="address to serve on (default %(default)s; any other needs a token)")
+    p.add_argument("--port", type=int, default=TWIN_DEFAULT_PORT,
+                   help="port to serve on (default %(default)s; 0: any free port)")
+    p.add_argument("--token", metavar="TOKEN",
+                   help="access token for every request and the stream (generated and printed for a non-local "
+                        "--bind when not given)")
+    p.add_argument("--rate", type=_positive, default=20.0, metavar="HZ",
+                   help="page updates per second (default %(default)s)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="stop after this many seconds")
+    return p
+
+
+def run_twin_command(args: argparse.Namespace) -> int:
+    """`gateway twin`: the view's package is imported here, never by `gateway run`."""
+    from .twin_view.app import run_twin
+
+    return run_twin(args)
+
+
+def add_calibrate_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway calibrate`: valve sections, lag, pump limit and sensor offsets from recorded logs."""
+    p = subparsers.add_parser(
+        "calibrate", help="identify the valve sections, flow lag, pump limit and sensor offsets from logs",
+        description="Fit the twin's hydraulic model to recorded logs (candump -L, BLF, ASC; the gateway's own or a "
+                    "logger's): per valve section and direction the gain (relative to the machine file's valve) and "
+                    "the deadband, the flow lag, the pump limit where the recording reached it and the sensor zero "
+                    "offsets where end stops were reached, each with its standard error and fit quality. Writes "
+                    "the calibration file that run, bench, replay and validate load (--calibration). Exit 0: all "
+                    "valve parameters and the lag identified; 3: some refused (named, the file has the rest); 2: a "
+                    "bad input. Needs scipy (the calibrate extra). See docs/calibration.md.")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="recorded frame logs (bench --session calibration "
+                                                          "records one)")
+    p.add_argument("--out", default="calibration.toml", metavar="FILE",
+                   help="calibration file to write (default %(default)s)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON (the issue's shape) on stdout")
+    p.add_argument("--geometry", metavar="FILE", help="machine file (TOML; default: the packaged LP-19)")
+    p.add_argument("--config", metavar="FILE", help="gateway config: its addresses decode the frames")
+    p.add_argument("--speed-mode", choices=("standard", "diverter"),
+                   help="speed mode of logs without the gateway's status frames (default: from the log, else standard)")
+    return p
+
+
+def _recordings(args: argparse.Namespace) -> tuple[Any, Any, list[Any]]:
+    """(config, machine, recordings) of `calibrate`/`validate`: each LOG read and checked (exit 2 when unusable)."""
+    import numpy as np
+
+    from .codec import GatewayDatabase
+    from .config import load_config
+    from .recording import read_recording
+
+    cfg = load_config(args.config)
+    machine = load_machine(args.geometry or cfg.machine_file)
+    a = cfg.addresses
+    db = GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=cfg.sensor_sas, gateway_sa=a.gateway_sa)
+    mode = None if args.speed_mode is None else args.speed_mode == "diverter"
+    recordings = []
+    for path in args.logs:
+        if not Path(path).is_file():
+            raise UsageError(f"LOG {path}: no such file")
+        try:
+            rec = read_recording(path, db, mode)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"LOG {path}: cannot read it as a frame log: {exc}") from None
+        if rec.t_s.size == 0 or not (rec.spool_permille != 0).any() or rec.reading_m.size == 0 or \
+                bool(np.isnan(rec.reading_m).all()):
+            raise UsageError(f"LOG {path}: no valve setpoints with motion and position readings of the DBC's frames")
+        recordings.append(rec)
+    return cfg, machine, recordings
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    """`gateway calibrate`: fit, print (text or JSON), write the calibration file; 0, 3 (some refused) or 2."""
+    try:
+        from . import calibrate as cal
+    except ImportError as exc:
+        raise UsageError(f"calibrate needs scipy, which the crane's install leaves out: pip install "
+                         f"'lp19-gateway[calibrate]' (make bench does) ({exc})") from None
+    from .calibration import calibration_toml
+
+    out = Path(args.out)
+    if out.is_dir() or not out.parent.is_dir():
+        raise UsageError(f"--out {out}: {'is a directory' if out.is_dir() else 'no such directory'}")
+    _, machine, recordings = _recordings(args)
+    result = cal.calibrate(machine, recordings)
+    calibration = result.calibration()
+    written = any(s.gain is not None or s.deadband_permille is not None for pair in calibration.valves for s in pair)
+    if written:
+        header = (f"LP-19 calibration: gateway calibrate {' '.join(args.logs)}\nmachine {machine.name}\n"
+                  f"values with their standard errors and fit quality: gateway calibrate --json, docs/calibration.md\n"
+                  + cal.format_result(result))
+        _write("--out", str(out), lambda: out.write_text(calibration_toml(calibration, header), encoding="utf-8"))
+    if args.json:
+        doc = result.as_dict()
+        doc["fit"]["calibration_file"] = str(out) if written else None
+        print(json.dumps(doc, indent=2, allow_nan=False))
+    else:
+        print(cal.format_result(result))
+        print(f"\nwrote {out}" if written else "\nno calibration file written: nothing was identified")
+    for e in result.unidentified:
+        print(f"gateway calibrate: unidentified {e.name}: {e.reason}", file=sys.stderr)
+    return result.exit_code
+
+
+def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `gateway validate`: the recorded spools through the nominal (and calibrated) twin vs the sensors."""
+    p = subparsers.add_parser(
+        "validate", help="replay a log's valve commands through the twin and compare with the measured rods",
+        description="Replay the valve commands recorded in a log through the twin's hydraulic model (the machine "
+                    "file's, and a calibration's with --calibration) and compare the predicted rod positions and "
+                    "CGD path with the measured ones: RMS and max error per cylinder and for the CGD, over time, "
+                    "with a plot. Each motion is predicted from where the sensors had the rod at rest before it; "
+                    "--free-run predicts the whole log from its first reading. See docs/calibration.md.")
+    p.add_argument("logs", nargs=1, metavar="LOG", help="the recorded frame log")
+    _calibration_option(p)
+    p.add_argument("--free-run", action="store_true", help="never re-anchor on the sensors (drift accumulates)")
+    p.add_argument("--plot", metavar="PATH.png", help="write predicted vs measured rods, errors and CGD path")
+    p.add_argument("--json", action="store_true", help="print the comparison as JSON on stdout")
+    p.add_argument("--geometry", metavar="FILE", help="machine file (TOML; default: the packaged LP-19)")
+    p.add_argument("--config", metavar="FILE", help="gateway config: its addresses and calibration_file")
+    p.add_argument("--speed-mode", choices=("standard", "diverter"),
+                   help="speed mode of a log without the gateway's status frames")
+    return p
+
+
+def run_validate(args: argparse.Namespace) -> int:
+    """`gateway validate`: print (or JSON) the error table, write the plot if asked."""
+    from . import validate as va
+    from .calibration import load_calibration
+
+    _check_output("--plot", args.plot, ".png")
+    cfg, machine, (rec,) = _recordings(args)
+    calibration = load_calibration(args.calibration) if args.calibration else cfg.calibration
+    result = va.validate(machine, rec, calibration, free_run=args.free_run, lag_s=cfg.twin.lag_s)
+    if args.plot:
+        _write("--plot", args.plot, lambda: va.write_plot(result, args.plot))
+    if args.json:
+        doc = result.as_dict()
+        doc["plot"] = args.plot
+        print(json.dumps(doc, indent=2, allow_nan=False))
+    else:
+        print(va.format_result(result))
+        if args.plot:
+            print(f"wrote {args.plot}")
+    return 0
+
+
 COMMANDS: dict[str, tuple[Callable[[Any], argparse.ArgumentParser], Callable[[argparse.Namespace], int]]] = {
     "analyze": (add_analyze_parser, run_analyze),
     "run": (add_run_parser, run_run),
     "bench": (add_bench_parser, run_bench_command),
     "replay": (add_replay_parser, run_replay),
     "monitor": (add_monitor_parser, run_monitor),
+    "calibrate": (add_calibrate_parser, run_calibrate),
+    "validate": (add_validate_parser, run_validate),
+    "twin": (add_twin_parser, run_twin_command),
 }
 """Subcommand name -> (register its parser, run it)."""
 

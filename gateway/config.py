@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 from . import bounds
 from .actuators import ACTUATORS
 from .bounds import Bound, dbc_period
+from .calibration import Calibration, load_calibration, twin_problem
 from .coordinator import BOUNDS as COORDINATION_BOUNDS
 from .coordinator import CoordinatorConfig
 from .errors import ConfigError, read_toml
@@ -101,6 +102,11 @@ class GatewayConfig:
     """The file the config was loaded from, named in every ConfigError ("<defaults>" when built in code)."""
     machine_file: str | None = None
     """The machine file, resolved against the config file's folder; None: the packaged LP-19 (lp19.toml)."""
+    calibration_file: str | None = None
+    """The calibration file (`gateway calibrate`; docs/calibration.md), resolved against the config file's folder;
+    None: the machine file's nominal valves."""
+    calibration: Calibration | None = None
+    """The loaded calibration: load_config reads calibration_file, `--calibration FILE` overrides (not a key)."""
     speed_mode: str = "standard"
     """One of SPEED_MODES: "standard" (0.39 m/s at full deflection) or "diverter" (0.67 m/s, pump + diverter)."""
     bus: BusConfig = BusConfig()
@@ -199,7 +205,7 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
     sections = {"bus": BusConfig, "addresses": AddressConfig, "loop": LoopConfig, "buttons": ButtonConfig,
                 "coordination": CoordinatorConfig, "estimator": EstimatorConfig, "twin": TwinConfig,
                 "safety": Limits}
-    top = {"machine_file", "speed_mode"}
+    top = {"machine_file", "speed_mode", "calibration_file"}
     for key in data:
         if key not in sections and key not in top:
             raise ConfigError(source, key, f"unknown section (known: {', '.join(sorted(set(sections) | top))})")
@@ -221,7 +227,16 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
         if not path.is_absolute() and source not in ("<defaults>",):
             path = Path(source).parent / path
         machine_file = str(path)
-    cfg = GatewayConfig(source=source, machine_file=machine_file, speed_mode=speed_mode, **built)
+    calibration_file = data.get("calibration_file")
+    if calibration_file is not None:
+        if not isinstance(calibration_file, str) or not calibration_file:
+            raise ConfigError(source, "calibration_file", f"must be a path, got {calibration_file!r}")
+        path = Path(calibration_file)
+        if not path.is_absolute() and source not in ("<defaults>",):
+            path = Path(source).parent / path
+        calibration_file = str(path)
+    cfg = GatewayConfig(source=source, machine_file=machine_file, calibration_file=calibration_file,
+                        speed_mode=speed_mode, **built)
     _check(cfg)
     return cfg
 
@@ -274,6 +289,11 @@ def BOUNDED(cfg: GatewayConfig) -> tuple[tuple[str, Any, dict[str, Bound] | Any]
 def machine_problem(cfg: GatewayConfig, machine: Any) -> ConfigError | None:
     """A setting the machine file makes unsafe (None if none): the slow-down must begin before the stop."""
     limit = machine.limits.singularity_condition
+    if cfg.calibration is not None:
+        problem = twin_problem(cfg.calibration, cfg.twin.gain_tolerance, cfg.twin.deadband_tolerance_permille,
+                               machine)
+        if problem is not None:
+            return problem
     if not cfg.coordination.singularity_slow_condition < limit:
         return ConfigError(cfg.source, "coordination.singularity_slow_condition",
                            f"{cfg.coordination.singularity_slow_condition:g} is outside 1..{limit:g} (below the "
@@ -310,4 +330,10 @@ def load_config(path: str | Path | None = None) -> GatewayConfig:
         return GatewayConfig()
     source = str(path)
     data = read_toml(path)
-    return parse_config(data, source)
+    cfg = parse_config(data, source)
+    return with_calibration(cfg, cfg.calibration_file) if cfg.calibration_file else cfg
+
+
+def with_calibration(cfg: GatewayConfig, path: str | Path) -> GatewayConfig:
+    """The config with a calibration file loaded and checked (ConfigError names the file and the field)."""
+    return dataclasses.replace(cfg, calibration_file=str(path), calibration=load_calibration(path))

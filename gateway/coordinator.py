@@ -481,7 +481,7 @@ class Coordinator:
         levers_in = (command.y, command.x, command.stand)
         wanted = []
         for lever, cyl, valve in zip(levers_in, self.machine.cylinders, self._valves()):
-            flow = shape_axis(lever, cfg.deadband, cfg.manual_expo) * valve.flow_at_full_l_min
+            flow = shape_axis(lever, cfg.deadband, cfg.manual_expo) * valve.full_flow_l_min(lever)
             wanted.append(velocity_for_flow_m_s(cyl, flow))
         step = cfg.manual_rod_accel_m_s2 * dt_s
         rods = tuple(0.0 if w == 0.0 else prev + max(-step, min(step, w - prev))
@@ -515,8 +515,9 @@ class Coordinator:
         cap = self.pump_capacity_l_min(diverter)
         scale = 1.0
         for q, valve in zip(flows, self._valves()):
-            if abs(q) > valve.flow_at_full_l_min:
-                scale = min(scale, valve.flow_at_full_l_min / abs(q))
+            full = valve.full_flow_l_min(q)
+            if abs(q) > full:
+                scale = min(scale, full / abs(q))
         if total * scale > cap:
             scale = cap / total
         spools = tuple(v.spool_permille(q * scale) for v, q in zip(self._valves(), flows))

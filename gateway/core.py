@@ -22,6 +22,7 @@ from . import coordinator as co
 from . import plausibility as pl
 from . import safety
 from .actuators import ACTUATORS
+from .calibration import calibrated_valves
 from .codec import (
     ActiveMode, ButtonState, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected,
     RejectReason, SensorFrame, SpeedMode, ValveState,
@@ -146,7 +147,10 @@ class GatewayCore:
         cfg = self.config
         self.db = GatewayDatabase(joystick_sa=cfg.addresses.joystick_sa, sensor_sas=cfg.sensor_sas,
                                   gateway_sa=cfg.addresses.gateway_sa)
-        self.coordinator = co.Coordinator(self.machine, cfg.coordination)
+        self.coordinator = co.Coordinator(self.machine, cfg.coordination,
+                                          calibrated_valves(self.machine, cfg.calibration))
+        self._offsets_m = cfg.calibration.offsets_m() if cfg.calibration and cfg.calibration.has_offsets else None
+        """The calibration's sensor zero offsets, subtracted from every reading (None: no calibrated offset)."""
         self.counters = {r: 0 for r in RejectReason}
         n = len(ACTUATORS)
         self.config_problem = config_problem(cfg, self.machine)
@@ -247,11 +251,12 @@ class GatewayCore:
         est = self.estimators[i]
         if not math.isfinite(d.rod_m):
             return safety.integrity_event(source, safety.EventKind.OUT_OF_RANGE)
-        self.last_sensor[i] = (d.rod_m, now_s)
+        rod = d.rod_m if self._offsets_m is None else d.rod_m - self._offsets_m[i]
+        self.last_sensor[i] = (rod, now_s)
         if not est.initialised:
-            est.reset(d.rod_m, now_s)
+            est.reset(rod, now_s)
         else:
-            est.update(d.rod_m, now_s)
+            est.update(rod, now_s)
         kind = safety.EventKind.BAD_COUNTER if result is CounterResult.JUMP else safety.EventKind.GOOD
         return safety.integrity_event(source, kind)
 

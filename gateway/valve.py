@@ -24,14 +24,31 @@ class ValveCharacteristic:
     flow_at_full_l_min: float
     deadband_permille: float
     min_flow_l_min: float = 0.5
+    retract_flow_at_full_l_min: float | None = None
+    """The retract side's own flow at full spool (a calibration's); None: the same as extending."""
+    retract_deadband_permille: float | None = None
+    """The retract side's own deadband (a calibration's); None: the same as extending."""
+
+    def side(self, sign: float) -> tuple[float, float]:
+        """(flow at full spool, deadband) of the side a signed spool or flow opens: retract's own where given."""
+        if sign < 0.0:
+            full, deadband = self.retract_flow_at_full_l_min, self.retract_deadband_permille
+            return (self.flow_at_full_l_min if full is None else full,
+                    self.deadband_permille if deadband is None else deadband)
+        return self.flow_at_full_l_min, self.deadband_permille
+
+    def full_flow_l_min(self, sign: float) -> float:
+        """Flow at full spool on the side a signed spool or flow opens."""
+        return self.side(sign)[0]
 
     def flow_l_min(self, spool_permille: float) -> float:
         """Flow for a spool command: zero inside the deadband, then linear to full flow at +/-1000."""
         s = min(max(spool_permille, -SPOOL_FULL), SPOOL_FULL)
-        travel = abs(s) - self.deadband_permille
+        full, deadband = self.side(s)
+        travel = abs(s) - deadband
         if travel <= 0.0:
             return 0.0
-        q = self.flow_at_full_l_min * travel / (SPOOL_FULL - self.deadband_permille)
+        q = full * travel / (SPOOL_FULL - deadband)
         return q if s > 0 else -q
 
     def spool_permille(self, flow_l_min: float) -> float:
@@ -39,7 +56,8 @@ class ValveCharacteristic:
         q = abs(flow_l_min)
         if q < self.min_flow_l_min:
             return 0.0
-        s = self.deadband_permille + (SPOOL_FULL - self.deadband_permille) * min(q / self.flow_at_full_l_min, 1.0)
+        full, deadband = self.side(flow_l_min)
+        s = deadband + (SPOOL_FULL - deadband) * min(q / full, 1.0)
         return s if flow_l_min > 0 else -s
 
 

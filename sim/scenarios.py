@@ -9,6 +9,7 @@ from gateway.codec import GatewayDatabase
 from gateway.kinematics.geometry import Machine, load_machine
 
 from . import machine as mach
+from .calibration import CalibrationOperator, start_xy_m
 from .faults import FaultSpec
 from .node import NodeConfig, SimNode
 from .operators import ApproachOperator, IdleOperator, Leg, LegsOperator, ManualLeverOperator, Operator
@@ -43,7 +44,7 @@ def jobs(machine: Machine) -> dict[str, tuple[tuple[float, float], tuple[Leg, ..
 
 JOBS: tuple[str, ...] = ("felling", "sweep", "diagonal", "square")
 SCENARIOS: tuple[str, ...] = ("approach", "approach-diverter", "manual", "idle", *JOBS,
-                              *(f"{j}-diverter" for j in JOBS), *(f"manual-{j}" for j in JOBS))
+                              *(f"{j}-diverter" for j in JOBS), *(f"manual-{j}" for j in JOBS), "calibration")
 
 
 def job_of(scenario: str) -> str | None:
@@ -57,6 +58,8 @@ def start_point(scenario: str, machine: Machine, start_reach_m: float | None) ->
     job = job_of(scenario)
     if job is not None:
         return jobs(machine)[job][0]
+    if scenario == "calibration":
+        return start_xy_m(machine)
     return (machine.approach.min_reach_m if start_reach_m is None else start_reach_m), machine.approach.height_m
 
 
@@ -68,6 +71,8 @@ def scenario_operator(scenario: str, machine: Machine, start_reach_m: float) -> 
         return ManualLeverOperator(machine, target_x_m=machine.approach.max_reach_m)
     if scenario == "idle":
         return IdleOperator()
+    if scenario == "calibration":
+        return CalibrationOperator(machine)
     job = job_of(scenario)
     if job is not None:
         return LegsOperator(jobs(machine)[job][1], machine=machine, manual=scenario.startswith("manual-"))

@@ -41,6 +41,10 @@ SESSIONS: dict[str, tuple[str, str]] = {
 }
 """Session name -> (sim scenario, speed mode). Each job runs coordinated in both speed modes and as its
 manual-lever counterpart."""
+SERVICE_SESSIONS: dict[str, tuple[str, str]] = {"calibration": ("calibration", "standard")}
+"""Sessions run by name only (`--session calibration`: the excitation `gateway calibrate` identifies a machine
+from, sim/calibration.py), not part of the default bench."""
+ALL_SESSIONS: dict[str, tuple[str, str]] = {**SESSIONS, **SERVICE_SESSIONS}
 HEADING_SKIP_M = 0.02
 """The heading error is judged after the first 2 cm of a leg (the issue's rule) and before its last 2 cm (the
 controlled stop's slow tail, where the path hold removes the last millimetres at a few mm/s)."""
@@ -111,11 +115,13 @@ def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
 
 def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim", log_path: Path | None = None,
                 max_duration_s: float = 240.0, seed: int = 0, config: GatewayConfig | None = None,
-                progress: Callable[[str], None] | None = None) -> SessionResult:
-    """Run one session to the end of its operator script (or max_duration_s) and measure it."""
+                progress: Callable[[str], None] | None = None,
+                tap: Callable[[float, int, bytes, bool], None] | None = None) -> SessionResult:
+    """Run one session to the end of its operator script (or max_duration_s) and measure it; tap (the twin
+    view's) sees every frame the gateway received and sent, at its session time."""
     from sim.scenarios import build_node
 
-    scenario, speed_mode = SESSIONS[name]
+    scenario, speed_mode = ALL_SESSIONS[name]
     machine = machine or load_machine()
     config = replace(config or GatewayConfig(), speed_mode=speed_mode)
     core = GatewayCore(config, machine)
@@ -146,6 +152,11 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
                         log.write(t, i, d, ext, True)
                     for f in out:
                         log.write(t, f.arbitration_id, f.data, True, False)
+                if tap is not None:
+                    for i, d, ext in frames:
+                        tap(t, i, d, ext)
+                    for f in out:
+                        tap(t, f.arbitration_id, f.data, True)
                 r = core.report
                 seen_faults.update(f.name for f in r.active_faults)
                 rec["t"].append(t)
@@ -378,9 +389,12 @@ def write_plots(results: list[SessionResult], out_dir: Path) -> list[Path]:
 
 
 def run_bench(sessions: list[str], *, out_dir: Path, clock: str = "sim", log: bool = True, plots: bool = True,
-              as_json: bool = False, seed: int = 0, machine_file: str | None = None) -> int:
-    """The main job: run each session, print progress and the summary table, write the log and the plots."""
+              as_json: bool = False, seed: int = 0, machine_file: str | None = None,
+              calibration: Any = None, tap: Callable[[float, int, bytes, bool], None] | None = None) -> int:
+    """The main job: run each session, print progress and the summary table, write the log and the plots;
+    with a calibration (gateway.calibration) the gateway runs on the calibrated valves."""
     machine = load_machine(machine_file)
+    config = GatewayConfig(calibration=calibration) if calibration is not None else None
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
     echo = (lambda s: print(s, file=sys.stderr)) if as_json else (lambda s: print(s, flush=True))
@@ -388,7 +402,7 @@ def run_bench(sessions: list[str], *, out_dir: Path, clock: str = "sim", log: bo
         log_path = out_dir / f"bench_{name}.log" if log else None
         echo(f"== session {name} ({'simulated' if clock == 'sim' else 'real-time'} clock)")
         results.append(run_session(name, machine=machine, clock=clock, log_path=log_path, seed=seed,
-                                   progress=echo))
+                                   config=config, progress=echo, tap=tap))
     written = write_plots(results, out_dir) if plots else []
     if as_json:
         doc = {"sessions": {r.name: r.as_dict() for r in results}, "plots": [str(p) for p in written],
