@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import enum
 import math
+import operator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Mapping, Sequence, TypeVar
 
 import can
 import cantools
@@ -93,13 +94,17 @@ class _Entry:
 
 
 def _raw_limits(message: Message) -> tuple[tuple[str, int, int], ...]:
+    """(signal, lowest, highest raw value) where the DBC range is narrower than the bit field (else no check)."""
     limits = []
     for sig in message.signals:
         if sig.minimum is None or sig.maximum is None:
             continue
         lo = math.ceil((sig.minimum - sig.offset) / sig.scale - 1e-9)
         hi = math.floor((sig.maximum - sig.offset) / sig.scale + 1e-9)
-        limits.append((sig.name, lo, hi))
+        half = 1 << (sig.length - 1)
+        width_lo, width_hi = (-half, half - 1) if sig.is_signed else (0, 2 * half - 1)
+        if lo > width_lo or hi < width_hi:
+            limits.append((sig.name, lo, hi))
     return tuple(limits)
 
 
@@ -119,6 +124,23 @@ def _check_float(name: str, value: float, lo: float, hi: float) -> float:
     if not isinstance(value, (int, float)) or isinstance(value, bool) or not lo <= value <= hi:
         raise ValueError(f"{name} = {value!r} outside {lo}..{hi}")
     return float(value)
+
+
+_E = TypeVar("_E", bound=enum.IntEnum)
+
+
+def _by_value(enum_type: type[_E]) -> dict[int, _E]:
+    """An IntEnum's members by value, for the per-frame lookups (an Enum call costs ~0.5 µs)."""
+    return {int(member): member for member in enum_type}
+
+
+N_SECTIONS = len(CylinderIndex)
+"""Cylinders, their sensors and valve sections."""
+_CYLINDERS = _by_value(CylinderIndex)
+_SENSOR_STATUSES = _by_value(SensorStatus)
+_VALVE_STATES = _by_value(ValveState)
+_BUTTON_STATES = operator.itemgetter(*BUTTON_SIGNALS)
+"""The 12 button states of a decoded BJM1, in J1939 button order."""
 
 
 class GatewayDatabase:
@@ -154,6 +176,8 @@ class GatewayDatabase:
         self._rod_scale_mm: tuple[float, ...] = tuple(
             self._by_name[name].message.get_signal_by_name("RodExtension").scale for name in SENSOR_MESSAGES)
         """RodExtension scale (mm per bit) by CylinderIndex."""
+        self._valve_entries: tuple[_Entry, ...] = tuple(self._by_name[name] for name in VALVE_MESSAGES)
+        """The valve setpoint messages by section."""
 
     def _role(self, name: str) -> tuple[_Kind, int, int]:
         if name == "BJM1":
@@ -237,7 +261,7 @@ class GatewayDatabase:
         reason = x_reason if x_reason is not None else y_reason
         valid = reason is None
         detail = "; ".join(d for d in (x_detail, y_detail) if d)
-        buttons = tuple(raw[name] for name in BUTTON_SIGNALS)
+        buttons = _BUTTON_STATES(raw)
         return JoystickFrame(
             x=x if valid else 0.0, y=y if valid else 0.0, x_raw=x_raw, y_raw=y_raw, valid=valid, reason=reason,
             detail=detail, neutral=valid and x_raw == 0 and y_raw == 0, buttons=buttons,
@@ -245,28 +269,28 @@ class GatewayDatabase:
         )
 
     def _decode_sensor(self, entry: _Entry, raw: Mapping[str, int | float]) -> SensorFrame | Rejected:
-        name = entry.message.name
         rod_raw = raw["RodExtension"]
         status = raw["SensorStatus"]
         if rod_raw == ROD_NOT_AVAILABLE:
-            return Rejected(RejectReason.NOT_AVAILABLE, name, "rod extension not available (0xFFFF)")
+            return Rejected(RejectReason.NOT_AVAILABLE, entry.message.name, "rod extension not available (0xFFFF)")
         if status >= SensorStatus.ERROR:
-            return Rejected(RejectReason.NOT_AVAILABLE, name, f"sensor status {SensorStatus(status).name}")
+            return Rejected(RejectReason.NOT_AVAILABLE, entry.message.name,
+                            f"sensor status {SensorStatus(status).name}")
         bad = self._out_of_range(entry, raw)
         if bad is not None:
             return bad
         rod_m = self._rod_scale_mm[entry.index] * rod_raw * 1e-3
-        return SensorFrame(CylinderIndex(entry.index), rod_m, SensorStatus(status), int(raw["Counter"]))
+        return SensorFrame(_CYLINDERS[entry.index], rod_m, _SENSOR_STATUSES[status], int(raw["Counter"]))
 
     def _decode_valve(self, entry: _Entry, raw: Mapping[str, int | float]) -> ValveFrame | Rejected:
         bad = self._out_of_range(entry, raw)
         if bad is not None:
             return bad
-        spool, state, failsafe = int(raw["SpoolCommand"]), ValveState(raw["ValveState"]), bool(raw["FailSafe"])
+        spool, state, failsafe = int(raw["SpoolCommand"]), _VALVE_STATES[raw["ValveState"]], bool(raw["FailSafe"])
         problem = _valve_inconsistency(spool, state, failsafe)
         if problem:
             return Rejected(RejectReason.INCONSISTENT, entry.message.name, problem)
-        return ValveFrame(CylinderIndex(entry.index), spool, state, failsafe, int(raw["Counter"]))
+        return ValveFrame(_CYLINDERS[entry.index], spool, state, failsafe, int(raw["Counter"]))
 
     # ---- encode -------------------------------------------------------------------------------------------
 
@@ -284,22 +308,22 @@ class GatewayDatabase:
         self, section: int, spool_permille: float, state: ValveState, failsafe: bool, counter: int,
     ) -> Frame:
         """Valve setpoint frame; spool rounded to 1 ‰ in -1000..1000 and consistent with ``state`` and ``failsafe``."""
-        section = _check_int("section", int(section), 0, len(CylinderIndex) - 1)
+        section = _check_int("section", int(section), 0, N_SECTIONS - 1)
         if not isinstance(spool_permille, (int, float)) or not math.isfinite(spool_permille):
             raise ValueError(f"SpoolCommand = {spool_permille!r} is not a finite number")
         spool = round(spool_permille)
         _check_int("SpoolCommand", spool, -1000, 1000)
-        state = ValveState(_check_int("ValveState", int(state), 0, 3))
+        state = _VALVE_STATES[_check_int("ValveState", int(state), 0, 3)]
         problem = _valve_inconsistency(spool, state, bool(failsafe))
         if problem:
             raise ValueError(problem)
         raw = {"SpoolCommand": spool, "ValveState": int(state), "FailSafe": int(bool(failsafe)),
                "Counter": _check_int("Counter", counter, 0, COUNTER_MODULO - 1)}
-        return self._encode_sealed(self._by_name[VALVE_MESSAGES[section]], raw)
+        return self._encode_sealed(self._valve_entries[section], raw)
 
     def encode_sensor(self, cylinder: int, rod_m: float | None, status: SensorStatus, counter: int) -> Frame:
         """Cylinder position frame (simulator side); ``rod_m`` None sends raw 0xFFFF (not available)."""
-        cylinder = _check_int("cylinder", int(cylinder), 0, len(CylinderIndex) - 1)
+        cylinder = _check_int("cylinder", int(cylinder), 0, N_SECTIONS - 1)
         entry = self._by_name[SENSOR_MESSAGES[cylinder]]
         sig = entry.message.get_signal_by_name("RodExtension")
         if rod_m is None:
@@ -406,10 +430,10 @@ class GatewayDatabase:
 def _valve_inconsistency(spool: int, state: ValveState, failsafe: bool) -> str:
     if failsafe and (spool != 0 or state is not ValveState.BLOCK):
         return f"FailSafe with SpoolCommand {spool} and ValveState {state.name} (needs 0 and BLOCK)"
-    if state in (ValveState.BLOCK, ValveState.FLOAT) and spool != 0:
+    if spool != 0 and state in (ValveState.BLOCK, ValveState.FLOAT):
         return f"ValveState {state.name} with SpoolCommand {spool} (needs 0)"
-    if state is ValveState.EXTEND and spool < 0:
+    if spool < 0 and state is ValveState.EXTEND:
         return f"ValveState EXTEND with SpoolCommand {spool} (needs >= 0)"
-    if state is ValveState.RETRACT and spool > 0:
+    if spool > 0 and state is ValveState.RETRACT:
         return f"ValveState RETRACT with SpoolCommand {spool} (needs <= 0)"
     return ""

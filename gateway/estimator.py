@@ -100,78 +100,90 @@ def transition(dt_s: float) -> np.ndarray:
     return np.array([[1.0, dt_s], [0.0, 1.0]])
 
 
+Vector2 = tuple[float, float]
+"""The filter's state as floats: (rod position m, velocity m/s)."""
+Matrix2 = tuple[float, float, float, float]
+"""A 2x2 matrix as floats, row by row (the covariance, the process noise)."""
+
+
+def process_noise_entries(dt_s: float, accel_psd_m2_s3: float) -> Matrix2:
+    """Discretised continuous white-noise-acceleration covariance over dt_s, row by row."""
+    q01 = accel_psd_m2_s3 * (dt_s**2 / 2.0)
+    return accel_psd_m2_s3 * (dt_s**3 / 3.0), q01, q01, accel_psd_m2_s3 * dt_s
+
+
 def process_noise(dt_s: float, accel_psd_m2_s3: float) -> np.ndarray:
-    """Discretised continuous white-noise-acceleration covariance over dt_s."""
-    return accel_psd_m2_s3 * np.array([[dt_s**3 / 3.0, dt_s**2 / 2.0],
-                                       [dt_s**2 / 2.0, dt_s]])
+    """process_noise_entries as the (2, 2) array filterpy takes."""
+    return np.array(process_noise_entries(dt_s, accel_psd_m2_s3)).reshape(2, 2)
 
 
-def _entries(m: np.ndarray) -> tuple[float, float, float, float]:
-    """The four entries of a 2x2 matrix as Python floats, row by row."""
-    (a, b), (c, d) = m.tolist()
-    return a, b, c, d
+def predict_state(x: Vector2, p: Matrix2, dt_s: float, q: Matrix2) -> tuple[Vector2, Matrix2]:
+    """filterpy's KalmanFilter.predict for F = transition(dt_s) and Q = q: x = F x, P = F P F' + Q.
 
-
-def predict_2state(x: np.ndarray, P: np.ndarray, dt_s: float, q: tuple[float, float, float, float]) -> None:
-    """filterpy's KalmanFilter.predict for F = transition(dt_s) and Q = q, in place on x (2, 1) and P (2, 2).
-
-    Closed form in scalar floats: predict() took ~7 µs through filterpy's matrix products, ~1.5 µs this way.
-    x = F x, P = F P F' + Q.
+    Closed form in floats: predict() took ~7 µs through filterpy's matrix products, well under 1 µs this way.
     """
-    (x0,), (x1,) = x.tolist()
-    (p00, p01), (p10, p11) = P.tolist()
+    x0, x1 = x
+    p00, p01, p10, p11 = p
     f00 = p00 + dt_s * p10
     f01 = p01 + dt_s * p11
-    x[0, 0] = x0 + dt_s * x1
-    P[0, 0] = f00 + f01 * dt_s + q[0]
-    P[0, 1] = f01 + q[1]
-    P[1, 0] = p10 + p11 * dt_s + q[2]
-    P[1, 1] = p11 + q[3]
+    return (x0 + dt_s * x1, x1), (f00 + f01 * dt_s + q[0], f01 + q[1], p10 + p11 * dt_s + q[2], p11 + q[3])
 
 
-def update_2state(x: np.ndarray, P: np.ndarray, z_m: float, r_m2: float) -> None:
-    """filterpy's KalmanFilter.update for H = [1, 0] and R = [[r_m2]], in place on x (2, 1) and P (2, 2).
+def update_state(x: Vector2, p: Matrix2, z_m: float, r_m2: float) -> tuple[Vector2, Matrix2]:
+    """filterpy's KalmanFilter.update for H = [1, 0] and R = [[r_m2]].
 
-    Closed form in scalar floats, with filterpy's Joseph form P = (I - KH) P (I - KH)' + K R K' (stable for
-    any gain); update() took ~22 µs through filterpy (with its bookkeeping copies), ~3 µs this way.
+    Closed form in floats, with filterpy's Joseph form P = (I - KH) P (I - KH)' + K R K' (stable for any
+    gain); update() took ~22 µs through filterpy (with its bookkeeping copies), about 1 µs this way.
     """
-    (x0,), (x1,) = x.tolist()
-    (p00, p01), (p10, p11) = P.tolist()
+    x0, x1 = x
+    p00, p01, p10, p11 = p
     s = p00 + r_m2
     k0 = p00 / s
     k1 = p10 / s
     y = z_m - x0
-    x[0, 0] = x0 + k0 * y
-    x[1, 0] = x1 + k1 * y
     a = 1.0 - k0
     a00, a01 = a * p00, a * p01
     a10, a11 = p10 - k1 * p00, p11 - k1 * p01
-    P[0, 0] = a00 * a + k0 * r_m2 * k0
-    P[0, 1] = a01 - a00 * k1 + k0 * r_m2 * k1
-    P[1, 0] = a10 * a + k1 * r_m2 * k0
-    P[1, 1] = a11 - a10 * k1 + k1 * r_m2 * k1
+    return (x0 + k0 * y, x1 + k1 * y), (a00 * a + k0 * r_m2 * k0, a01 - a00 * k1 + k0 * r_m2 * k1,
+                                        a10 * a + k1 * r_m2 * k0, a11 - a10 * k1 + k1 * r_m2 * k1)
+
+
+def _as_arrays(x: Vector2, p: Matrix2) -> tuple[np.ndarray, np.ndarray]:
+    """The state as filterpy holds it: x (2, 1), P (2, 2)."""
+    return np.array(x).reshape(2, 1), np.array(p).reshape(2, 2)
+
+
+def predict_2state(x: np.ndarray, P: np.ndarray, dt_s: float, q: Matrix2) -> None:
+    """predict_state in place on x (2, 1) and P (2, 2), as filterpy's predict works (the tests compare them)."""
+    x[:], P[:] = _as_arrays(*predict_state(tuple(x.ravel().tolist()), tuple(P.ravel().tolist()), dt_s, q))
+
+
+def update_2state(x: np.ndarray, P: np.ndarray, z_m: float, r_m2: float) -> None:
+    """update_state in place on x (2, 1) and P (2, 2), as filterpy's update works."""
+    x[:], P[:] = _as_arrays(*update_state(tuple(x.ravel().tolist()), tuple(P.ravel().tolist()), z_m, r_m2))
 
 
 class CylinderEstimator:
     """Kalman filter of one rod's position and velocity with NIS gating and fault latching.
 
-    The state x (2, 1) and covariance P (2, 2) are plain arrays, advanced by the closed forms above; the tests
-    prove every step equal to filterpy's KalmanFilter with F = transition(dt), Q = process_noise(dt) and
-    H = [1, 0], R = the gated measurement variance (the way codec.RawLayout is proven equal to cantools).
+    The state and covariance are floats, advanced by the closed forms above (x and P give them as filterpy's
+    arrays); the tests prove every step equal to filterpy's KalmanFilter with F = transition(dt),
+    Q = process_noise(dt) and H = [1, 0], R = the gated measurement variance (the way codec.RawLayout is
+    proven equal to cantools).
     """
 
     def __init__(self, config: EstimatorConfig = EstimatorConfig()) -> None:
         self.config = config
-        self.x = np.zeros((2, 1))
+        self._x: Vector2 = (0.0, 0.0)
         """State: rod position (m) and velocity (m/s)."""
-        self.P = np.eye(2)
-        """State covariance."""
+        self._p: Matrix2 = (1.0, 0.0, 0.0, 1.0)
+        """State covariance, row by row."""
         self.last_r_m2 = config.measurement_std_m**2
         """Measurement variance of the last accepted update (the noise plus the timing-jitter term)."""
         self._r0 = config.measurement_std_m**2
         self._since_accept_s = 0.0
         self._model_dt_s = config.dt_s
-        self._q = _entries(process_noise(config.dt_s, config.accel_psd_m2_s3))
+        self._q = process_noise_entries(config.dt_s, config.accel_psd_m2_s3)
         self._initialised = False
         self._rejections = 0
         self._recent: deque[bool] = deque(maxlen=config.window_frames)
@@ -182,8 +194,8 @@ class CylinderEstimator:
         """(Re-)initialise at a measured position, at rest, clearing rejections and the fault."""
         if not (math.isfinite(rod_m) and math.isfinite(now_s)):
             raise ValueError("reset needs a finite rod position and time")
-        self.x = np.array([[float(rod_m)], [0.0]])
-        self.P = np.diag([self.config.measurement_std_m**2, self.config.initial_velocity_std_m_s**2])
+        self._x = (float(rod_m), 0.0)
+        self._p = (self.config.measurement_std_m**2, 0.0, 0.0, self.config.initial_velocity_std_m_s**2)
         self._initialised = True
         self._rejections = 0
         self._recent.clear()
@@ -199,31 +211,30 @@ class CylinderEstimator:
             return
         self._since_accept_s += dt_s
         if self._fault or self._since_accept_s > self.config.timeout_s:
-            self.x[1, 0] = 0.0
+            self._x = (self._x[0], 0.0)
             return
         if dt_s != self._model_dt_s:
             self._model_dt_s = dt_s
-            self._q = _entries(process_noise(dt_s, self.config.accel_psd_m2_s3))
-        predict_2state(self.x, self.P, dt_s, self._q)
+            self._q = process_noise_entries(dt_s, self.config.accel_psd_m2_s3)
+        self._x, self._p = predict_state(self._x, self._p, dt_s, self._q)
 
     def update(self, rod_m: float | np.ndarray, now_s: float) -> UpdateResult:
         """Gate a measurement on its NIS; only an accepted one touches the state."""
-        z_m = rod_m if isinstance(rod_m, float) else float(column_z(rod_m)[0, 0])
+        z_m = float(rod_m) if isinstance(rod_m, float) else float(column_z(rod_m)[0, 0])
         if not self._initialised:
             if math.isfinite(z_m) and math.isfinite(now_s):
                 self.reset(z_m, now_s)
                 return UpdateResult(True, 0.0)
             return self._reject(math.inf)
-        x, P = self.x, self.P
-        (x0,), (x1,) = x.tolist()
+        x0, x1 = self._x
         y = z_m - x0
         jitter_m = x1 * self.config.timing_jitter_s
         r = self._r0 + jitter_m * jitter_m
-        nis = y * y / (P[0, 0] + r)
+        nis = y * y / (self._p[0] + r)
         if self._fault or not math.isfinite(nis) or nis > self.config.nis_gate:
             return self._reject(nis if math.isfinite(nis) else math.inf)
         self.last_r_m2 = r
-        update_2state(x, P, z_m, r)
+        self._x, self._p = update_state(self._x, self._p, z_m, r)
         self._rejections = 0
         self._recent.append(False)
         self._since_accept_s = 0.0
@@ -245,19 +256,29 @@ class CylinderEstimator:
         return self._initialised
 
     @property
+    def x(self) -> np.ndarray:
+        """State (2, 1): rod position (m) and velocity (m/s), a copy as filterpy holds it."""
+        return np.array(self._x).reshape(2, 1)
+
+    @property
+    def P(self) -> np.ndarray:
+        """State covariance (2, 2), a copy."""
+        return np.array(self._p).reshape(2, 2)
+
+    @property
     def rod_m(self) -> float:
         """Estimated rod position (m); NaN before initialisation."""
-        return float(self.x[0, 0]) if self._initialised else math.nan
+        return self._x[0] if self._initialised else math.nan
 
     @property
     def velocity_m_s(self) -> float:
         """Estimated rod velocity (m/s); NaN before initialisation."""
-        return float(self.x[1, 0]) if self._initialised else math.nan
+        return self._x[1] if self._initialised else math.nan
 
     @property
     def position_std_m(self) -> float:
         """One-sigma position uncertainty (m) of the current estimate."""
-        return math.sqrt(self.P[0, 0]) if self._initialised else math.inf
+        return math.sqrt(self._p[0]) if self._initialised else math.inf
 
     @property
     def consecutive_rejections(self) -> int:

@@ -9,7 +9,7 @@ i.e. neutral seen with the fault gone, enable pressed to acknowledge, then press
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import Enum, IntEnum
 from typing import Mapping
 
@@ -174,6 +174,9 @@ _COUNTER_FAULT: dict[tuple[Source, EventKind], Fault] = {
     (s, k): fault_for(_EVENT_FAULT_KIND[k], s) for s in CYLINDERS for k in _COUNTED}
 """The fault each up/down error counter raises: the sensors' (BJM1 carries no checksum or counter, so the
 joystick has neither counter; such a verdict on it is a decoding error, raised at once as JOYSTICK_ERROR)."""
+_COUNTER_KEYS: dict[Source, tuple[tuple[Source, EventKind], ...]] = {
+    s: tuple((s, k) for k in _COUNTED) for s in Source}
+"""The keys of each source's error counters (a good frame counts both down)."""
 
 
 @dataclass(frozen=True)
@@ -195,6 +198,7 @@ class Limits:
     integrity_count_max: int = 5
     """Counter saturation: recovery needs at most this many good frames."""
     occurrence_count_max: int = OCCURRENCE_COUNT_MAX
+    """Where each DTC's DM1 occurrence count saturates (7 bits, and 127 means 'not available')."""
     joystick_period_s: float = field(default_factory=dbc_period("BJM1"))
     """BJM1's GenMsgCycleTime, resolved once when the limits are made: not a setting (the DBC is the source)."""
     sensor_period_s: float = field(default_factory=dbc_period(*SENSOR_MESSAGES))
@@ -242,11 +246,17 @@ class JoystickInput:
     """Latest joystick frame as decoded by the gateway; age_s None until the first frame."""
 
     age_s: float | None = None
+    """Time since the latest BJM1 frame (s); older than joystick_timeout_s: JOYSTICK_TIMEOUT."""
     error: bool = False
+    """The latest frame, or one of this cycle, said error (1022, a watched button at 10, invalid): JOYSTICK_ERROR."""
     not_available: bool = False
+    """The latest frame, or one of this cycle, said not available (1023, a watched button at 11)."""
     neutral: bool = True
+    """The latest frame is valid with the stick at neutral: needed to arm, to acknowledge and to toggle the mode."""
     enable_pressed: bool = False
+    """The enable (dead-man) button is held: its rising edge arms or acknowledges, its release ends ACTIVE."""
     mode_toggle_pressed: bool = False
+    """The mode button is held: its rising edge in READY, at rest, toggles coordinated / manual."""
 
 
 @dataclass(frozen=True)
@@ -254,8 +264,11 @@ class SensorInput:
     """One cylinder's estimator outputs; age_s (of the last accepted measurement) None until one."""
 
     age_s: float | None = None
+    """Age of the last accepted measurement (s); older than sensor_timeout_s: the sensor's TIMEOUT."""
     innovation_fault: bool = False
+    """The filter rejected too many readings, in a row or within its window: the sensor's INNOVATION fault."""
     in_stroke: bool = True
+    """The filtered rod lies within its stroke (± gateway.core.STROKE_TOLERANCE_M); False: OUT_OF_STROKE."""
     responding: bool = True
     """False when the twin sees the rod not moving as its valve command says (gateway.plausibility)."""
     agrees_with_twin: bool = True
@@ -381,9 +394,8 @@ def _integrity(state: SupervisorState, events: tuple[IntegrityEvent, ...], limit
     hits: set[Fault] = set()
     for ev in events:
         if ev.kind == EventKind.GOOD:
-            for k in _COUNTED:
-                key = (ev.source, k)
-                if key in counts:
+            for key in _COUNTER_KEYS[ev.source]:
+                if counts.get(key):                     # 0 stays 0, a source without the counter has none
                     counts[key] = max(0, counts[key] - limits.integrity_count_down)
             if pending:
                 pending = {f for f in pending if f.source != ev.source}
@@ -400,7 +412,7 @@ def _integrity(state: SupervisorState, events: tuple[IntegrityEvent, ...], limit
     present = set(hits | pending)
     for key, n in counts.items():
         f = _COUNTER_FAULT[key]
-        if peak[key] >= limits.integrity_fault_threshold or (f in state.active and n > 0):
+        if peak[key] >= limits.integrity_fault_threshold or (n > 0 and f in state.active):
             present.add(f)
     return counts, frozenset(pending), present
 
@@ -411,7 +423,7 @@ def _conditions(state: SupervisorState, inputs: CycleInputs, limits: Limits, sta
     present: set[Fault] = set()
     js = inputs.joystick
     floats = [inputs.now_s, js.age_s] + [s.age_s for s in inputs.sensors]
-    if not all(_finite(v) for v in floats) or not inputs.command_finite:
+    if not all(map(_finite, floats)) or not inputs.command_finite:
         present.add(Fault.NOT_FINITE)
     if not inputs.compute_ok:
         present.add(Fault.COMPUTE)
@@ -425,8 +437,9 @@ def _conditions(state: SupervisorState, inputs: CycleInputs, limits: Limits, sta
         present.add(Fault.JOYSTICK_ERROR)
     if js.age_s is not None and js.not_available:
         present.add(Fault.JOYSTICK_NOT_AVAILABLE)
+    sensor_timeout_s = limits.sensor_timeout_s
     for source, s in zip(CYLINDERS, inputs.sensors):
-        if _stale(s.age_s, limits.sensor_timeout_s):
+        if _stale(s.age_s, sensor_timeout_s):
             present.add(fault_for(FaultKind.TIMEOUT, source))
         if s.innovation_fault:
             present.add(fault_for(FaultKind.INNOVATION, source))
@@ -506,11 +519,11 @@ def step(state: SupervisorState, inputs: CycleInputs, limits: Limits = Limits()
     reported = active | inputs.advisories
     dtcs = tuple(dm1_dtcs(reported, occurrences))
     lamps = dm1_lamps(reported, present_f)
-    new_state = replace(state, state=new, active=active, occurrences=occurrences, error_counts=counts,
-                        pending=pending, seen=frozenset(seen), boot_s=boot_s,
-                        enable_prev=js.enable_pressed, toggle_prev=js.mode_toggle_pressed,
-                        rest_seen=rest_seen, reset_armed=reset_armed, dm1_prev=(dtcs, lamps),
-                        advisories=inputs.advisories)
+    new_state = SupervisorState(state=new, active=active, occurrences=occurrences, error_counts=counts,
+                                pending=pending, seen=frozenset(seen), boot_s=boot_s,
+                                enable_prev=js.enable_pressed, toggle_prev=js.mode_toggle_pressed,
+                                rest_seen=rest_seen, reset_armed=reset_armed, dm1_prev=(dtcs, lamps),
+                                advisories=inputs.advisories)
     decision = Decision(
         state=new,
         motion_allowed=new == State.ACTIVE,

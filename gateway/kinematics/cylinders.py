@@ -122,7 +122,7 @@ def cylinder_motion(machine: Machine, theta1, theta2, rates: LinkRates, point: t
     xp = namespace(theta1, theta2, cgd)
     poses = _link_poses(machine, theta1, theta2, cgd, xp)
     lrates = _link_rates(machine, poses, rates, point, cgd_omega, cgd_eps)
-    cols: list[list] = [[] for _ in range(10)]
+    rows: list[tuple] = []
     for i, cyl in enumerate(machine.cylinders):
         px, py, prx, pry = _point(poses[PARENT_LINK[i]], cyl.base_local_m)
         qx, qy, qrx, qry = _point(poses[CHILD_LINK[i]], cyl.rod_local_m)
@@ -139,9 +139,8 @@ def cylinder_motion(machine: Machine, theta1, theta2, rates: LinkRates, point: t
         acc = (dx * ax + dy * ay) * inv + rot
         jerk = (3.0 * (vx * ax + vy * ay) + dx * jx + dy * jy - 3.0 * vel * acc) * inv
         omega = (dx * vy - dy * vx) * inv * inv
-        for col, value in zip(cols, (px, py, qx, qy, length, vel, acc, jerk, rot, omega)):
-            col.append(value)
-    return CylinderMotion(*(tuple(c) for c in cols))  # type: ignore[arg-type]
+        rows.append((px, py, qx, qy, length, vel, acc, jerk, rot, omega))
+    return CylinderMotion(*zip(*rows))  # type: ignore[arg-type]
 
 
 def rod_extension_m(machine: Machine, length_m: Triple) -> Triple:

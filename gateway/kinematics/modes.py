@@ -119,11 +119,10 @@ def detect(machine: Machine, reach_x_m: Any, reach_vx_m_s: Any, extension_m: tup
     lim = machine.limits
     appr = machine.approach
     margin = lim.stroke_margin_m
-    rod_accel = tuple(abs(rod_accel_m_s2[i]) > lim.rod_accel_limit_m_s2[i] for i in range(3))
-    rod_jerk = tuple(abs(rod_jerk_m_s3[i]) > lim.rod_jerk_limit_m_s3[i] for i in range(3))
-    stroke_end = tuple(((extension_m[i] > c.stroke_m - margin) & (rod_velocity_m_s[i] > 0.0))
-                       | ((extension_m[i] < margin) & (rod_velocity_m_s[i] < 0.0))
-                       for i, c in enumerate(machine.cylinders))
+    rod_accel = tuple(abs(a) > a_lim for a, a_lim in zip(rod_accel_m_s2, lim.rod_accel_limit_m_s2))
+    rod_jerk = tuple(abs(j) > j_lim for j, j_lim in zip(rod_jerk_m_s3, lim.rod_jerk_limit_m_s3))
+    stroke_end = tuple(((ext > c.stroke_m - margin) & (v > 0.0)) | ((ext < margin) & (v < 0.0))
+                       for ext, v, c in zip(extension_m, rod_velocity_m_s, machine.cylinders))
     max_reach = (reach_x_m > appr.max_reach_m - lim.reach_margin_m) & (reach_vx_m_s > 0.0)
     min_reach = (reach_x_m < appr.min_reach_m + lim.reach_margin_m) & (reach_vx_m_s < 0.0)
     pump = pump_flow_l_min > pump_capacity_l_min
