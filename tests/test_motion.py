@@ -236,3 +236,20 @@ def test_degenerate_path_raises():
     assert path.length_m == 0.0
     with pytest.raises(WorkspaceError, match="coincide"):
         path.sample(motion.steady(1.0, 0.39), np.array([0.0]))
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.001, 0.3, 0.5, 0.9, 0.9976, 1.0])
+def test_time_at_is_when_the_profile_first_reaches_a_distance(fraction):
+    p = motion.scurve(4.2, 0.39, 0.6, 4.0, 0.35)
+    t = p.time_at(4.2 * fraction)
+    assert float(p.sample(t)[0]) == pytest.approx(4.2 * fraction, abs=1e-9)
+    assert t == 0.0 or float(p.sample(t - 1e-6)[0]) < 4.2 * fraction
+    assert p.time_at(5.0) == p.duration_s
+
+
+def test_stop_from_is_the_jerk_limited_stop():
+    t, d = motion.stop_from(0.39, 1.0, 8.0)
+    assert t == pytest.approx(0.39 / 1.0 + 1.0 / 8.0)
+    assert d == pytest.approx(0.39 * t / 2)
+    t, d = motion.stop_from(0.05, 1.0, 8.0)                 # too slow to reach the full deceleration
+    assert t == pytest.approx(2 * (0.05 * 8.0) ** 0.5 / 8.0) and d == pytest.approx(0.05 * t / 2)

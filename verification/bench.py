@@ -106,11 +106,13 @@ class SessionResult:
 
 
 def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
-    """The kinematic layer's prediction: an S-curve over the reach range with the coordinator's limits."""
+    """The kinematic layer's prediction of the measured event: an S-curve over the reach range with the
+    coordinator's limits, until it is within ARRIVE_TOL_M of the maximum reach (as the bench times the approach;
+    the full stop comes 0.28 s later)."""
     c = config.coordination
     v = c.speed_diverter_m_s if config.diverter else c.speed_standard_m_s
     d = machine.approach.max_reach_m - machine.approach.min_reach_m
-    return motion.scurve(d, v, c.max_accel_m_s2, c.max_jerk_m_s3, c.brake_accel_m_s2).duration_s
+    return motion.scurve(d, v, c.max_accel_m_s2, c.max_jerk_m_s3, c.brake_accel_m_s2).time_at(d - ARRIVE_TOL_M)
 
 
 def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim", log_path: Path | None = None,

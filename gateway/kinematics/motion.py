@@ -37,6 +37,21 @@ class Profile:
         a = a0 + j * u
         return s, v, a, j
 
+    def time_at(self, distance_m: float) -> float:
+        """When the path coordinate first reaches distance_m (bisection: s(t) never decreases on a profile)."""
+        lo, hi = 0.0, self.duration_s
+        if distance_m <= 0.0:
+            return 0.0
+        if distance_m >= float(self.sample(hi)[0]):
+            return hi
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if float(self.sample(mid)[0]) >= distance_m:
+                hi = mid
+            else:
+                lo = mid
+        return hi
+
 
 def _chain(name: str, v_start: float, pieces: list[tuple[float, float, float]]) -> Profile:
     """Build a Profile from (duration, a0, jerk) pieces, carrying s and v across the joins exactly."""
