@@ -13,7 +13,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -261,13 +261,17 @@ def _bus_config(cfg: Any, args: argparse.Namespace) -> Any:
                                                              ("bitrate", args.bitrate)) if v is not None})
 
 
-def _checked_setup(args: argparse.Namespace) -> tuple[Any, Any]:
+def _checked_setup(args: argparse.Namespace, trusted: Collection[int] | None = None) -> tuple[Any, Any]:
     """(config, machine) from --config, --speed-mode and --geometry, refused as a whole (exit 2) when a bound or the
-    machine's limit is crossed: what `run` and `replay` both start from."""
+    machine's limit is crossed: what `run` and `replay` both start from. With trusted uids (`run`), a config,
+    machine or calibration file that others could change is refused before it is used (gateway.filetrust)."""
     import dataclasses
 
     from .config import config_problem, load_config
+    from .filetrust import require_trusted
 
+    if trusted is not None:
+        require_trusted(args.config, trusted)
     cfg = load_config(args.config)
     if args.speed_mode:
         cfg = dataclasses.replace(cfg, speed_mode=args.speed_mode)
@@ -275,6 +279,9 @@ def _checked_setup(args: argparse.Namespace) -> tuple[Any, Any]:
         from .config import with_calibration
 
         cfg = with_calibration(cfg, args.calibration)
+    if trusted is not None:
+        require_trusted(args.geometry or cfg.machine_file, trusted)
+        require_trusted(cfg.calibration_file, trusted)
     machine = load_machine(args.geometry or cfg.machine_file)
     problem = config_problem(cfg, machine)
     if problem is not None:
@@ -374,15 +381,30 @@ def _check_link(bus: Any, bus_cfg: Any) -> None:
                  state.sample_point)
 
 
+RUN_UMASK = 0o027
+"""`gateway run` creates files 0640 and directories 0750 at most (the unit's UMask=0027, also when run by hand)."""
+
+
 def run_run(args: argparse.Namespace) -> int:
-    """`gateway run`: load and check everything first (nothing is sent on a bad input), then loop."""
+    """`gateway run` with RUN_UMASK in force while it runs (restored after, for an in-process caller)."""
+    previous = os.umask(RUN_UMASK)
+    try:
+        return _run_gateway(args)
+    finally:
+        os.umask(previous)
+
+
+def _run_gateway(args: argparse.Namespace) -> int:
+    """`gateway run`: load and check everything first (nothing is sent on a bad input or an untrusted file), then
+    loop."""
     import signal
 
     from . import runtime
     from .core import GatewayCore
+    from .filetrust import trusted_uids
 
     setup_logging(args.log_level)
-    cfg, machine = _checked_setup(args)
+    cfg, machine = _checked_setup(args, trusted_uids())
     bus_cfg = _bus_config(cfg, args)
     core = GatewayCore(cfg, machine)
     log = runtime.FrameLog(args.log, channel=bus_cfg.channel or "can0") if args.log else None

@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import socket
+import stat
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +72,8 @@ LOG_KEEP = 48
 """Rotated files kept (the oldest is deleted): with LOG_MAX_BYTES, 2.4 GB, about a day of frames."""
 LOG_FLUSH_S = 1.0
 """At most this much of the log is lost when the process is killed (watchdog, power)."""
+LOG_FILE_MODE = 0o640
+"""The most a frame log file allows (owner read-write, group read): never world-readable, whatever the umask."""
 
 
 class FrameLog:
@@ -79,7 +82,8 @@ class FrameLog:
     Evidence, never a hazard: an existing file is rotated away at start (a restart keeps the crash's log), the file
     is flushed every LOG_FLUSH_S and rotated by size, and any failure while running (a full disk, an I/O error, a
     removed medium) stops the logging with one error line and sets ``failed``; the loop goes on (the runner
-    reports it as the advisory LOG_FAILED DTC). Received frames carry the interface's receive timestamp.
+    reports it as the advisory LOG_FAILED DTC). Received frames carry the interface's receive timestamp. Each file
+    is at most LOG_FILE_MODE (0640): the frames show what the operator did, for the owner and its group only.
     """
 
     def __init__(self, path: str | Path, channel: str = "can0", *, max_bytes: int = LOG_MAX_BYTES,
@@ -97,6 +101,7 @@ class FrameLog:
             if keep_previous:
                 self._rotate_existing()
             self._writer: can.Listener | None = can.Logger(str(self.path))
+            self._restrict()
         except OSError as exc:
             raise InputError(str(self.path), None, f"cannot write the log: {exc}") from None
         self._last_flush = time.monotonic()
@@ -118,9 +123,14 @@ class FrameLog:
                     self._writer.stop()
                     self._rotate_existing()
                     self._writer = can.Logger(str(self.path))
+                    self._restrict()
                     self.rotations += 1
         except (OSError, ValueError) as exc:
             self._fail(exc)
+
+    def _restrict(self) -> None:
+        """Take away every permission beyond LOG_FILE_MODE from the file just opened (never adds any)."""
+        os.chmod(self.path, stat.S_IMODE(self.path.stat().st_mode) & LOG_FILE_MODE)
 
     def _flush(self) -> None:
         file = getattr(self._writer, "file", None)
