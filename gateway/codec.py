@@ -51,6 +51,7 @@ from gateway.protocol import (
     JOYSTICK_ERROR,
     JOYSTICK_FULL,
     JOYSTICK_NOT_AVAILABLE,
+    PGN_KEY_MASK,
     PGN_MASK_ID,
     ROD_NOT_AVAILABLE,
     SENSOR_MESSAGES,
@@ -169,7 +170,7 @@ class GatewayDatabase:
                 crc_seed=crc8_update(0xFF, pgn_bytes(pgn)), layout=RawLayout.of(message),
                 arbitration_id=(message.frame_id & PGN_MASK_ID) | sa, raw_limits=_raw_limits(message),
             )
-            self._by_key[message.frame_id & PGN_MASK_ID] = entry
+            self._by_key[message.frame_id & PGN_KEY_MASK] = entry
             self._by_name[message.name] = entry
         self.ids: dict[str, int] = {name: e.arbitration_id for name, e in self._by_name.items()}
         """Arbitration id of every DBC message at the configured source addresses, by message name."""
@@ -192,10 +193,10 @@ class GatewayDatabase:
     # ---- decode -------------------------------------------------------------------------------------------
 
     def decode(self, arbitration_id: int, data: bytes, is_extended: bool = True) -> Decoded:
-        """Classify one received frame; never raises. Checks: id (priority+PGN), source address, DLC 8, CRC, values."""
+        """Classify one received frame; never raises. Checks: PGN (any priority), source address, DLC 8, CRC, values."""
         if not is_extended or not isinstance(arbitration_id, int) or not 0 <= arbitration_id <= 0x1FFFFFFF:
             return Rejected(RejectReason.UNKNOWN_ID, None, f"not a 29-bit id: {arbitration_id!r} ext={is_extended}")
-        entry = self._by_key.get(arbitration_id & PGN_MASK_ID)
+        entry = self._by_key.get(arbitration_id & PGN_KEY_MASK)
         if entry is None:
             return Rejected(RejectReason.UNKNOWN_ID, None, f"id {arbitration_id:#010x}")
         name = entry.message.name

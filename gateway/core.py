@@ -35,6 +35,9 @@ from .kinematics.geometry import Machine
 LOG = logging.getLogger("gateway")
 REJECT_LOG_INTERVAL_S = 1.0
 """Each reject reason is logged at most once per this interval, with the running count (never silently)."""
+FOREIGN_IDS_LOGGED = 256
+"""Foreign ids (UNKNOWN_ID: other nodes' traffic on a shared bus, normal) are logged once each at DEBUG, up to
+this many ids (bounded: a flood of random ids cannot grow the set); they are always counted."""
 STATE_LOG_BURST = 5
 """State and fault-set changes logged back to back before the budget below applies (a normal fault, its
 acknowledgement and recovery fit in it)."""
@@ -184,6 +187,7 @@ class GatewayCore:
         self.pending_tp: deque[tuple[float, Frame]] = deque()
         self.rejected_log: deque[tuple[float, Rejected]] = deque(maxlen=REJECTED_KEPT)
         self._reject_logged_s: dict[RejectReason, float] = {}
+        self._foreign_logged: set[int] = set()
         self._state_log = _StateLog()
         self.frames_received = 0
         self.clock_steps_back = 0
@@ -232,7 +236,14 @@ class GatewayCore:
         return events
 
     def _log_reject(self, now_s: float, arbitration_id: int, d: Rejected) -> None:
-        """Log a rejected frame, at most once per reason and interval, with the count so far."""
+        """Log a rejected frame, at most once per reason and interval, with the count so far; a foreign id once,
+        at DEBUG (a shared machine bus carries the engine's and others' frames all the time)."""
+        if d.reason is RejectReason.UNKNOWN_ID:
+            if arbitration_id not in self._foreign_logged and len(self._foreign_logged) < FOREIGN_IDS_LOGGED:
+                self._foreign_logged.add(arbitration_id)
+                LOG.debug("foreign frame %#010x (not for the gateway); %d UNKNOWN_ID so far", arbitration_id,
+                          self.counters[d.reason])
+            return
         last = self._reject_logged_s.get(d.reason)
         if last is None or now_s - last >= REJECT_LOG_INTERVAL_S:
             self._reject_logged_s[d.reason] = now_s

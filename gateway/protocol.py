@@ -25,7 +25,10 @@ class State(IntEnum):
 
 
 PGN_MASK_ID: int = 0x1FFFFF00
-"""Id bits a receiver matches on: priority and PGN (with PS), everything but the source address."""
+"""Id bits of a message as the DBC defines it: priority and PGN (with PS), everything but the source address."""
+PGN_KEY_MASK: int = 0x03FFFF00
+"""Id bits a receiver matches on: the PGN (data page, PF, PS) alone. J1939-21 leaves the priority to the sender
+(a joystick configured to send BJM1 at priority 6 is still BJM1); the source address is checked on its own."""
 JOYSTICK_FULL: int = 1000
 """BJM1 raw position at full deflection."""
 JOYSTICK_ERROR: int = 1022

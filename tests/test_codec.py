@@ -165,7 +165,17 @@ def test_unknown_id():
     assert engine_speed == Rejected(RejectReason.UNKNOWN_ID, None, "id 0x0cf00400")
     assert DB.decode(0x123, bytes(8), is_extended=False).reason is RejectReason.UNKNOWN_ID
     assert DB.decode(BJM1_ID & 0x7FF, bytes(8), is_extended=False).reason is RejectReason.UNKNOWN_ID
-    assert DB.decode(0x18FDD613, DB.encode_joystick(0, 0).data).reason is RejectReason.UNKNOWN_ID  # priority 6
+
+
+
+@pytest.mark.parametrize("priority", [0, 3, 6, 7])
+def test_a_message_is_matched_by_its_pgn_whatever_its_priority(priority):
+    """J1939-21: the priority is the sender's; a BJM1 at priority 6 (a joystick's own setting) is still BJM1."""
+    data = DB.encode_joystick(0.3, -0.5).data
+    got = DB.decode((BJM1_ID & ~(7 << 26)) | (priority << 26), data)
+    assert isinstance(got, JoystickFrame) and got.valid and (got.x, got.y) == pytest.approx((0.3, -0.5))
+    sensor = DB.encode_sensor(CylinderIndex.ARM, 0.5, SensorStatus.OK, 3)
+    assert isinstance(DB.decode((sensor.arbitration_id & ~(7 << 26)) | (priority << 26), sensor.data), SensorFrame)
 
 
 def test_other_source():

@@ -36,3 +36,23 @@ def test_a_flapping_enable_on_the_rig_logs_a_bounded_number_of_lines(caplog):
     assert 100 <= sum(1 for c, p in zip(rig.history[1:], rig.history) if c.report.state != p.report.state)
     assert len(lines) <= STATE_LOG_BURST + 4 / STATE_LOG_INTERVAL_S + 1, len(lines)
     assert any("not logged" in line for line in lines)
+
+
+def test_foreign_frames_are_counted_and_logged_once_per_id_at_debug(caplog):
+    """A shared bus: the engine's EEC1 every 10 ms is counted, logged once at DEBUG, never as a warning."""
+    from gateway.codec import RejectReason
+    from gateway.config import GatewayConfig
+    from gateway.core import FOREIGN_IDS_LOGGED, GatewayCore
+
+    core = GatewayCore(GatewayConfig(), load_machine())
+    caplog.set_level(logging.DEBUG, logger="gateway")
+    for k in range(200):
+        core.step(k * 0.01, [(0x0CF00400, bytes(8), True), (0x18FEF100 | (k % 3), bytes(8), True)])
+    foreign = [r for r in caplog.records if "foreign frame" in r.getMessage()]
+    assert core.counters[RejectReason.UNKNOWN_ID] == 400
+    assert len(foreign) == 4 and all(r.levelno == logging.DEBUG for r in foreign)
+    assert not [r for r in caplog.records if "UNKNOWN_ID" in r.getMessage() and r.levelno >= logging.WARNING]
+    for k in range(FOREIGN_IDS_LOGGED + 50):                              # a flood of random ids: bounded
+        core.step(2.0 + k * 0.01, [(0x10000000 + k, bytes(8), True)])
+    foreign = [r for r in caplog.records if "foreign frame" in r.getMessage()]
+    assert len(foreign) == FOREIGN_IDS_LOGGED                             # 4 ids before, then up to the bound
