@@ -20,7 +20,7 @@ import stat
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import can
 
@@ -105,6 +105,14 @@ class FrameLog:
         except OSError as exc:
             raise InputError(str(self.path), None, f"cannot write the log: {exc}") from None
         self._last_flush = time.monotonic()
+
+    def write_cycle(self, timestamp_s: float, received: Iterable[tuple[int, bytes, bool]],
+                    sent: Iterable[Frame]) -> None:
+        """Record one gateway cycle at its time: the frames it received (id, data, extended), then those it sent."""
+        for arbitration_id, data, is_extended in received:
+            self.write(timestamp_s, arbitration_id, data, is_extended, True)
+        for frame in sent:
+            self.write(timestamp_s, frame.arbitration_id, frame.data, True, False)
 
     def write(self, timestamp_s: float, arbitration_id: int, data: bytes, is_extended: bool, is_rx: bool) -> None:
         """Record one frame with its time; a failure stops the logging (see the class docstring), never raises."""

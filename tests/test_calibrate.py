@@ -137,10 +137,7 @@ def _run_operator(operator, log: Path) -> None:
             rig.sim()
             if rig.gateway_due:
                 received, sent = rig.gateway()
-                for i, d, ext in received:
-                    frame_log.write(t, i, d, ext, True)
-                for f in sent:
-                    frame_log.write(t, f.arbitration_id, f.data, True, False)
+                frame_log.write_cycle(t, received, sent)
             rig.advance()
     finally:
         frame_log.close()

@@ -150,10 +150,7 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
                 gw_rx += len(frames)
                 gw_tx += len(out)
                 if log is not None:
-                    for i, d, ext in frames:
-                        log.write(t, i, d, ext, True)
-                    for f in out:
-                        log.write(t, f.arbitration_id, f.data, True, False)
+                    log.write_cycle(t, frames, out)
                 if tap is not None:
                     for i, d, ext in frames:
                         tap(t, i, d, ext)

@@ -43,10 +43,7 @@ def record_log(path: Path, *, scenario: str = "approach", faults: Sequence[str] 
             rig.sim()
             if rig.gateway_due:
                 frames, out = rig.gateway()
-                for i, d, ext in frames:
-                    log.write(t, i, d, ext, True)
-                for f in out:
-                    log.write(t, f.arbitration_id, f.data, True, False)
+                log.write_cycle(t, frames, out)
                 for fault in core.report.active_faults:
                     first.setdefault(fault.name, t)
             rig.advance()
