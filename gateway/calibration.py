@@ -42,7 +42,9 @@ BOUNDS: Mapping[str, Bound] = {
                             "calibration"),
     "deadband_permille": Bound(0.0, 300.0, "a proportional section's deadband: at most 30 % of the spool travel"),
     "lag_s": Bound(0.005, 0.5, "a hydraulic rod's velocity lag (the twin's own lag_s range)"),
-    "offset_m": Bound(-0.05, 0.05, "a position sensor's zero offset: beyond 50 mm it is a mounting fault"),
+    "offset_m": Bound(-0.025, 0.025, "a position sensor's zero offset, at most the 25 mm stroke stop margin (a "
+                                     "wrong one cannot drive a rod onto its end stop); beyond it is a mounting "
+                                     "fault to fix, not to calibrate away"),
     "pump_l_min": Bound(10.0, 2000.0, "a pump's flow limit, L/min"),
 }
 """Hard bounds of every calibrated value (gateway.bounds' Bound: lo, hi, why)."""

@@ -246,7 +246,7 @@ def test_file_round_trip_and_per_direction_valves():
     ("format = 1\n[valves.bom.extend]\ngain = 1.0\n", "valves.bom", "unknown key"),
     ("format = 1\n[valves.boom.extend]\ngian = 1.0\n", "valves.boom.extend.gian", "unknown key"),
     ("format = 1\n[valves.boom.extend]\ngain = 'big'\n", "valves.boom.extend.gain", "must be a number"),
-    ("format = 1\n[sensors.arm]\noffset_m = 0.2\n", "sensors.arm.offset_m", "0.2 is outside -0.05..0.05"),
+    ("format = 1\n[sensors.arm]\noffset_m = 0.2\n", "sensors.arm.offset_m", "0.2 is outside -0.025..0.025"),
     ("format = 1\n[pump]\nstandard_l_min = 5000\n", "pump.standard_l_min", "5000 is outside 10..2000"),
     ("format = 1\nextra = 1\n", "extra", "unknown key"),
 ])
