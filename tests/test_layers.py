@@ -48,12 +48,17 @@ def test_no_module_imports_a_layer_above_its_own(layer):
 def test_gateway_run_loads_no_simulator_verification_or_plotting():
     code = ("import sys\nfrom gateway import cli\n"
             "try:\n    cli.main(['run', '--help'])\nexcept SystemExit:\n    pass\n"
-            "print(sorted({m.split('.')[0] for m in sys.modules}))")
+            "print(sorted({m for m in sys.modules}))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 0, r.stderr
-    loaded = set(ast.literal_eval(r.stdout.strip().splitlines()[-1]))
+    modules = set(ast.literal_eval(r.stdout.strip().splitlines()[-1]))
+    loaded = {m.split(".")[0] for m in modules}
     assert "gateway" in loaded  # the check sees the modules the run path loads
-    assert not loaded & {"sim", "verification", "matplotlib", "pytest", "hypothesis"}, sorted(loaded)
+    assert not loaded & {"sim", "verification", "matplotlib", "pytest", "hypothesis", "scipy", "selenium"}, \
+        sorted(loaded)
+    offline = {"gateway.calibrate", "gateway.twinmodel", "gateway.validate", "gateway.analyze_map",
+               "gateway.twin_view", "gateway.replay", "gateway.monitor"}
+    assert not modules & offline, sorted(modules & offline)              # offline tools stay off the run path
 
 
 def test_the_crane_installs_only_what_it_runs():
