@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import signal
-import uuid
 from pathlib import Path
 
 import can
@@ -21,24 +19,7 @@ from gateway.codec import GatewayDatabase, OtherFrame, ValveFrame
 from gateway.safety import State
 
 
-@pytest.fixture(autouse=True)
-def signals():
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
-
-
-@pytest.fixture
-def channel() -> str:
-    return f"lp19-cli-{uuid.uuid4().hex[:8]}"
-
-
-@pytest.fixture
-def listener(channel):
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    yield bus
-    bus.shutdown()
+pytestmark = pytest.mark.usefixtures("restore_signals")      # gateway run installs SIGINT/SIGTERM handlers
 
 
 def drain(bus: can.BusABC) -> list[can.Message]:

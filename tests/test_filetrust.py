@@ -7,12 +7,9 @@ The rule is gateway/filetrust.py's; the trusted uids are passed in, so the refus
 from __future__ import annotations
 
 import os
-import signal
 import stat
-import uuid
 from pathlib import Path
 
-import can
 import pytest
 
 from gateway import cli
@@ -27,12 +24,7 @@ IS_ROOT = os.geteuid() == 0
 PACKAGED_MACHINE = Path(geometry.__file__).with_name(geometry.DEFAULT_MACHINE_FILE)
 
 
-@pytest.fixture(autouse=True)
-def signals():
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
+pytestmark = pytest.mark.usefixtures("restore_signals")      # gateway run installs SIGINT/SIGTERM handlers
 
 
 @pytest.fixture
@@ -231,17 +223,6 @@ def test_packaged_machine_file_passes_the_check_in_this_install():
 
 
 # ---- gateway run: refused -> exit 2, one line, nothing on the bus -----------------------------------------
-
-@pytest.fixture
-def channel() -> str:
-    return f"lp19-trust-{uuid.uuid4().hex[:8]}"
-
-
-@pytest.fixture
-def listener(channel):
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    yield bus
-    bus.shutdown()
 
 
 def _run(capsys, *argv: str) -> tuple[int, str, str]:
