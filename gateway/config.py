@@ -219,22 +219,8 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
         built["estimator"] = dataclasses.replace(est, timeout_s=built["safety"].sensor_timeout_s)
     if speed_mode not in SPEED_MODES:
         raise ConfigError(source, "speed_mode", f"must be one of {', '.join(SPEED_MODES)}, got {speed_mode!r}")
-    machine_file = data.get("machine_file")
-    if machine_file is not None:
-        if not isinstance(machine_file, str) or not machine_file:
-            raise ConfigError(source, "machine_file", f"must be a path, got {machine_file!r}")
-        path = Path(machine_file)
-        if not path.is_absolute() and source not in ("<defaults>",):
-            path = Path(source).parent / path
-        machine_file = str(path)
-    calibration_file = data.get("calibration_file")
-    if calibration_file is not None:
-        if not isinstance(calibration_file, str) or not calibration_file:
-            raise ConfigError(source, "calibration_file", f"must be a path, got {calibration_file!r}")
-        path = Path(calibration_file)
-        if not path.is_absolute() and source not in ("<defaults>",):
-            path = Path(source).parent / path
-        calibration_file = str(path)
+    machine_file = _file_key(data, "machine_file", source)
+    calibration_file = _file_key(data, "calibration_file", source)
     cfg = GatewayConfig(source=source, machine_file=machine_file, calibration_file=calibration_file,
                         speed_mode=speed_mode, **built)
     _check(cfg)
@@ -277,6 +263,19 @@ def _check(cfg: GatewayConfig) -> None:
     if cfg.bus.bitrate is not None and cfg.bus.bitrate not in (125_000, 250_000, 500_000, 1_000_000):
         raise ConfigError(src, "bus.bitrate", f"must be a CAN bitrate (125000, 250000, 500000, 1000000), "
                                               f"got {cfg.bus.bitrate}")
+
+
+def _file_key(data: dict[str, Any], key: str, source: str) -> str | None:
+    """A file named by the config (None if absent), a relative path taken from the config file's folder."""
+    value = data.get(key)
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise ConfigError(source, key, f"must be a path, got {value!r}")
+    path = Path(value)
+    if not path.is_absolute() and source not in ("<defaults>",):
+        path = Path(source).parent / path
+    return str(path)
 
 
 def BOUNDED(cfg: GatewayConfig) -> tuple[tuple[str, Any, dict[str, Bound] | Any], ...]:
