@@ -499,15 +499,13 @@ def run_bench_command(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: is not a directory")
     calibration = None
     if args.calibration:
-        from .calibration import load_calibration, twin_problem
-        from .plausibility import TwinConfig
+        from .config import GatewayConfig, config_problem, with_calibration
 
-        calibration = load_calibration(args.calibration)
-        twin = TwinConfig()
-        problem = twin_problem(calibration, twin.gain_tolerance, twin.deadband_tolerance_permille,
-                               load_machine(args.geometry))
+        cfg = with_calibration(GatewayConfig(), args.calibration)
+        problem = config_problem(cfg, load_machine(args.geometry))   # the check run and replay make
         if problem is not None:
             raise problem
+        calibration = cfg.calibration
     viewer = None
     if args.twin is not None:
         from .twin_view.app import start_bench_viewer
