@@ -588,14 +588,12 @@ def run_monitor(args: argparse.Namespace) -> int:
     import signal
 
     from . import runtime
-    from .codec import GatewayDatabase
-    from .config import load_config
+    from .config import frame_database, load_config
     from .monitor import MonitorView
 
     cfg = load_config(args.config)
     bus_cfg = _bus_config(cfg, args)
-    a = cfg.addresses
-    view = MonitorView(GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=cfg.sensor_sas, gateway_sa=a.gateway_sa))
+    view = MonitorView(frame_database(cfg))
     bus = runtime.open_bus(bus_cfg)
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
@@ -685,14 +683,12 @@ def _recordings(args: argparse.Namespace) -> tuple[Any, Any, list[Any]]:
     """(config, machine, recordings) of `calibrate`/`validate`: each LOG read and checked (exit 2 when unusable)."""
     import numpy as np
 
-    from .codec import GatewayDatabase
-    from .config import load_config
+    from .config import frame_database, load_config
     from .recording import read_recording
 
     cfg = load_config(args.config)
     machine = load_machine(args.geometry or cfg.machine_file)
-    a = cfg.addresses
-    db = GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=cfg.sensor_sas, gateway_sa=a.gateway_sa)
+    db = frame_database(cfg)
     mode = None if args.speed_mode is None else args.speed_mode == "diverter"
     recordings = []
     for path in args.logs:

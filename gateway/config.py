@@ -17,6 +17,7 @@ from . import bounds
 from .actuators import ACTUATORS
 from .bounds import Bound, dbc_period
 from .calibration import Calibration, load_calibration, twin_problem
+from .codec import GatewayDatabase
 from .coordinator import BOUNDS as COORDINATION_BOUNDS
 from .coordinator import CoordinatorConfig
 from .errors import ConfigError, read_toml
@@ -276,6 +277,13 @@ def _file_key(data: dict[str, Any], key: str, source: str) -> str | None:
     if not path.is_absolute() and source not in ("<defaults>",):
         path = Path(source).parent / path
     return str(path)
+
+
+def frame_database(cfg: GatewayConfig) -> GatewayDatabase:
+    """The CAN database at the config's source addresses: what the core, the monitor, calibrate and the twin view
+    encode and decode with."""
+    a = cfg.addresses
+    return GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=cfg.sensor_sas, gateway_sa=a.gateway_sa)
 
 
 def BOUNDED(cfg: GatewayConfig) -> tuple[tuple[str, Any, dict[str, Bound] | Any], ...]:

@@ -27,7 +27,7 @@ from .codec import (
     ActiveMode, ButtonState, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected,
     RejectReason, SensorFrame, SpeedMode, ValveState,
 )
-from .config import GatewayConfig, config_problem
+from .config import GatewayConfig, config_problem, frame_database
 from .estimator import CylinderEstimator
 from .kinematics import modes
 from .kinematics.geometry import Machine
@@ -148,8 +148,7 @@ class GatewayCore:
 
     def __post_init__(self) -> None:
         cfg = self.config
-        self.db = GatewayDatabase(joystick_sa=cfg.addresses.joystick_sa, sensor_sas=cfg.sensor_sas,
-                                  gateway_sa=cfg.addresses.gateway_sa)
+        self.db = frame_database(cfg)
         self.coordinator = co.Coordinator(self.machine, cfg.coordination,
                                           calibrated_valves(self.machine, cfg.calibration))
         self._offsets_m = cfg.calibration.offsets_m() if cfg.calibration and cfg.calibration.has_offsets else None

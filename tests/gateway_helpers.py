@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable, Iterator, Sequence
 
 from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, OtherFrame, ValveFrame, frame_crc
-from gateway.config import GatewayConfig
+from gateway.config import GatewayConfig, frame_database
 from gateway.core import GatewayCore
 from gateway.j1939 import Dm1Message, Frame, parse_id, read_dm1s
 from gateway.kinematics.geometry import Machine
@@ -92,9 +92,7 @@ class Rig:
 
     def __post_init__(self) -> None:
         self.core = GatewayCore(self.config, self.machine)
-        a = self.config.addresses
-        self.db = GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=self.config.sensor_sas,
-                                  gateway_sa=a.gateway_sa)
+        self.db = frame_database(self.config)
         self.stick = StickOperator()
         start = self.machine.approach.min_reach_m if self.start_reach_m is None else self.start_reach_m
         params = mach.machine_params(self.machine)

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..actuators import ACTUATORS
 from ..codec import GatewayDatabase
-from ..config import GatewayConfig
+from ..config import GatewayConfig, frame_database
 from ..coordinator import Line, pose_from_rods, shape_stick
 from ..j1939 import PGN_DM1, PGN_TP_CM, PGN_TP_DT, Dm1Message, parse_id, read_dm1s
 from ..kinematics.cylinders import joint_angles_from_lengths
@@ -277,9 +277,7 @@ class TwinModel:
 
     def __post_init__(self) -> None:
         if self.db is None:
-            a = self.config.addresses
-            self.db = GatewayDatabase(joystick_sa=a.joystick_sa, sensor_sas=self.config.sensor_sas,
-                                      gateway_sa=a.gateway_sa)
+            self.db = frame_database(self.config)
         self.reset()
 
     def reset(self) -> None:
