@@ -293,14 +293,17 @@ class TwinHandler(BaseHTTPRequestHandler):
         for k, v in SECURITY_HEADERS:
             self.send_header(k, v)
 
-    def _send(self, status: HTTPStatus, body: bytes, ctype: str, *, cookie: str | None = None) -> None:
-        """One complete answer."""
+    def _send(self, status: HTTPStatus, body: bytes, ctype: str, *, cookie: str | None = None,
+              allow: str | None = None) -> None:
+        """One complete answer (Set-Cookie and Allow where given)."""
         self.send_response(status)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         if cookie:
             self.send_header("Set-Cookie", cookie)
+        if allow:
+            self.send_header("Allow", allow)
         self._security_headers()
         self.end_headers()
         if self.command != "HEAD" and body:
@@ -309,16 +312,7 @@ class TwinHandler(BaseHTTPRequestHandler):
     def _refuse(self, status: HTTPStatus, reason: str, *, allow: str | None = None) -> None:
         """A 4xx (or the 500 of a bug) with a one-line JSON reason."""
         body = json.dumps({"error": reason, "status": int(status)}).encode()
-        self.send_response(status)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        if allow:
-            self.send_header("Allow", allow)
-        self._security_headers()
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(body)
+        self._send(status, body, "application/json", allow=allow)
 
     def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
         """The base class's own refusals (a malformed request line, an unknown method) as one-line JSON."""
