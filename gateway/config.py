@@ -16,6 +16,8 @@ from typing import Any, Mapping, TypeVar
 
 from . import bounds
 from .actuators import ACTUATORS
+from .adaptation import BOUNDS as ADAPT_BOUNDS
+from .adaptation import AdaptConfig
 from .answers import NetworkConfig
 from .bounds import Bound, dbc_period
 from .calibration import Calibration, load_calibration, twin_problem
@@ -181,12 +183,12 @@ class GatewayConfig:
     machine_file: str | None = None
     """The machine file, resolved against the config file's folder; None: the packaged LP-19 (lp19.toml)."""
     calibration_file: str | None = None
+    """The calibration file (`gateway calibrate`; docs/calibration.md), resolved against the config file's folder;
+    None: the machine file's nominal valves."""
     dbc_file: str | None = None
     """The machine's own CAN database (docs/j1939.md), resolved against the config file's folder; None: the packaged
     dbc/lp19_gateway.dbc. It must hold every message and signal the gateway uses under the same names (ids,
     priorities, scaling, ranges and periods may differ); the periods and ranges are taken from it."""
-    """The calibration file (`gateway calibrate`; docs/calibration.md), resolved against the config file's folder;
-    None: the machine file's nominal valves."""
     calibration: Calibration | None = None
     """The loaded calibration: load_config reads calibration_file, `--calibration FILE` overrides (not a key)."""
     speed_mode: str = "standard"
@@ -212,6 +214,8 @@ class GatewayConfig:
     """[estimator]: each cylinder's Kalman filter; its timeout is the safety section's sensor timeout."""
     twin: TwinConfig = TwinConfig()
     """[twin]: the plausibility twin's uncertainties and windows (gateway.plausibility)."""
+    adaptation: AdaptConfig = AdaptConfig()
+    """[adaptation]: the coordinator's online valve learner (gateway.adaptation), bounded by the twin's tolerances."""
     safety: Limits = field(default_factory=Limits)
     """[safety]: the supervisor's timeouts and error counters (gateway.safety)."""
 
@@ -295,7 +299,7 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
                 "valves": ValveConfig,
                 "loop": LoopConfig, "buttons": ButtonConfig,
                 "coordination": CoordinatorConfig, "estimator": EstimatorConfig, "twin": TwinConfig,
-                "safety": Limits}
+                "adaptation": AdaptConfig, "safety": Limits}
     top = {"machine_file", "speed_mode", "calibration_file", "dbc_file"}
     for key in data:
         if key not in sections and key not in top:
@@ -465,7 +469,7 @@ def BOUNDED(cfg: GatewayConfig) -> tuple[tuple[str, Any, dict[str, Bound] | Any]
     """(section, its values, its hard bounds) of every bounded section of a config."""
     return (("safety", cfg.safety, LIMIT_BOUNDS), ("estimator", cfg.estimator, ESTIMATOR_BOUNDS),
             ("coordination", cfg.coordination, COORDINATION_BOUNDS), ("twin", cfg.twin, TWIN_BOUNDS),
-            ("loop", cfg.loop, LOOP_BOUNDS), ("joystick", cfg.joystick, JOYSTICK_BOUNDS))
+            ("adaptation", cfg.adaptation, ADAPT_BOUNDS), ("loop", cfg.loop, LOOP_BOUNDS), ("joystick", cfg.joystick, JOYSTICK_BOUNDS))
 
 
 def machine_problem(cfg: GatewayConfig, machine: Any) -> ConfigError | None:

@@ -281,6 +281,10 @@ class Coordinator:
     def _valves(self) -> tuple[ValveCharacteristic, ...]:
         return self.valves  # type: ignore[return-value]
 
+    def with_valves(self, valves: tuple[ValveCharacteristic, ...]) -> "Coordinator":
+        """The same pipeline planning with other valve characteristics (the online learner's, gateway.adaptation)."""
+        return replace(self, valves=valves)
+
     def max_speed_m_s(self, diverter: bool) -> float:
         """CGD speed at full deflection in the active speed mode (Table 1: 0.39 / 0.67 m/s)."""
         return self.config.speed_diverter_m_s if diverter else self.config.speed_standard_m_s

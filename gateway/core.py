@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
+from . import adaptation as ad
 from . import addressing, answers, safety
 from . import coordinator as co
 from . import plausibility as pl
@@ -190,6 +191,14 @@ class GatewayCore:
                              for m in self.rod_models]
         self._sent_spools: tuple[int, ...] = (0,) * n
         """The spools of the last valve frames: what the valves hold until this cycle's frames."""
+        valves = self.coordinator.valves
+        self.learners = (ad.learners(self.machine.cylinders, [m.valve for m in self.rod_models], valves,
+                                     self.twin_cfg.gain_tolerance, tol) if cfg.adaptation.enabled else ())
+        """Each rod's online valve learner (gateway.adaptation); empty when [adaptation] enabled = false."""
+        self._learned_pending = False
+        """Learned since the coordinator last took the learners' valves: it takes them at rest, so that
+        a line is planned with one model from its start to its stop (a model changing under the path hold's
+        integral would make the CGD wander off the line while the integral unwinds)."""
         self.supervisor = safety.SupervisorState()
         self.co_state = co.CoordinatorState()
         self.mode = ActiveMode.COORDINATED
@@ -458,6 +467,42 @@ class GatewayCore:
             verdicts.append(pl.step(twin, cfg, dt_s, targets[i], open_speed, reading, now_s,
                                     source in latched_sources, self._twin_windows))
         self.twin_verdicts = tuple(verdicts)
+        if self.learners:
+            self._adapt(now_s, dt_s, spools, targets, latched_sources)
+
+    def _adapt(self, now_s: float, dt_s: float, spools: tuple[int, ...], targets: tuple[float, ...],
+               latched: set[safety.Source]) -> None:
+        """Feed each rod's valve learner the cycle's spools and reading (gateway.adaptation); at rest after any
+        learning the coordinator takes the valves as learned. A rod with a latched fault is reset to the starting
+        model."""
+        cfg, twin = self.config.adaptation, self.twin_cfg
+        fit = self.supervisor.state == safety.State.ACTIVE and not self.supervisor.active
+        if fit and any(spools):
+            demand = sum(abs(m.valve.flow_l_min(float(s))) for m, s in zip(self.rod_models, spools))
+            fit = demand <= cfg.pump_margin * self.machine.hydraulics.pump_capacity_l_min(self.config.diverter)
+        learned = False
+        for i, (learner, source) in enumerate(zip(self.learners, safety.CYLINDERS)):
+            if source in latched:
+                if learner.updates or learner.reading_m is not None:
+                    ad.reset(learner)
+                    learner.updates = 0
+                    learned = True
+                continue
+            last = self.last_sensor[i]
+            reading = last[0] if last is not None and last[1] == now_s else None
+            verdict = self.twin_verdicts[i]
+            learned |= ad.step(learner, cfg, twin.lag_s, twin.gain_tolerance, twin.deadband_tolerance_permille,
+                               dt_s, float(spools[i]), reading, now_s, fit and not verdict.alarm)
+        self._learned_pending |= learned
+        if self._learned_pending and self.co_state.line is None:
+            self._learned_pending = False
+            self._apply_learned()
+
+    def _apply_learned(self) -> None:
+        """The coordinator with the learners' valves (the twin keeps the machine file's)."""
+        min_flow = self.rod_models[0].valve.min_flow_l_min
+        self.coordinator = self.coordinator.with_valves(tuple(ad.valve(learner, min_flow)
+                                                              for learner in self.learners))
 
     def _pose(self) -> co.Pose | None:
         """The filtered pose, or None until every sensor has been seen."""

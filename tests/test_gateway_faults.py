@@ -262,6 +262,9 @@ class _NanCoordinator:
     def manual(self, *args, **kw):
         return self.real.manual(*args, **kw)
 
+    def with_valves(self, valves):
+        return _NanCoordinator(self.real.with_valves(valves))
+
 
 def command_nan(rig: Rig) -> Injection:
     """NaN in the coordinator's output, forced by wrapping the coordinator: NOT_FINITE in that step.

@@ -86,7 +86,9 @@ def test_a_rod_driven_into_its_end_stop_slows_over_the_last_50_mm(button, end):
         seen.append((stroke - e if end == "out" else e, abs(v)))
     cushion = [(d, v) for d, v in seen if d <= c.stroke_cushion_m]
     assert len(cushion) > 50
-    lag_allowance = c.cushion_rate_1_s * c.stroke_cushion_speed_m_s * 0.06 + 0.005
+    # a first-order lag (60 ms) behind a command falling at cushion_rate x v trails it by cushion_rate x v x lag;
+    # v is the speed the rod enters with (the stand's full speed, above stroke_cushion_speed_m_s)
+    lag_allowance = c.cushion_rate_1_s * max(c.stroke_cushion_speed_m_s, cushion[0][1]) * 0.06 + 0.005
     for d, v in cushion:
         assert v <= c.cushion_rate_1_s * max(d - c.stroke_stop_margin_m, 0.0) + lag_allowance, (d, v)
     speeds = [v for _, v in cushion]

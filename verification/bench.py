@@ -126,6 +126,8 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
     scenario, speed_mode = ALL_SESSIONS[name]
     machine = machine or load_machine()
     config = replace(config or GatewayConfig(), speed_mode=speed_mode)
+    if name in SERVICE_SESSIONS:          # its spool levels are designed through the starting model: nothing learned
+        config = replace(config, adaptation=replace(config.adaptation, enabled=False))
     core = GatewayCore(config, machine)
     node = build_node(scenario, machine=machine, seed=seed, trace_period_s=0.01, db=frame_database(config))
     rig = Lockstep(core, node, sim_step_s=SIM_STEP_S, name="lp19-bench")

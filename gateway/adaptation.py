@@ -1,0 +1,236 @@
+"""Online valve adaptation: the coordinator's valve model learns each section's true gain and deadband as it works.
+
+The straight-line heading (within 1° over every 2 cm) needs each section's flow to about 1 %: a 6 % gain error
+or a 10 ‰ deadband error turns the CGD's path by 1–2° wherever one rod moves slowly (a leg's first and last
+centimetres). `gateway calibrate` identifies the valves offline from recordings; this module does the same
+online, per section and direction, from what the gateway sent and what the sensors then showed:
+
+    model       a rod's flow follows the spool's: q = F (|s| - d) / (1000 - d) beyond the deadband d, through
+                the same first-order lag as the twin (TwinConfig.lag_s); F = g x the machine file's full flow
+    features    the lagged |s|/1000 and the lagged "valve open on this side", integrated exactly over a cycle
+    observation the rod's sensor displacement over a 0.1 s window against that integral (no estimator lag)
+    update      an extended Kalman filter on (g, d), with a slow random walk so it follows a warming oil
+
+What it may learn is bounded by the plausibility twin's own tolerances around the machine file's valve
+(TwinConfig.gain_tolerance, deadband_tolerance_permille: the region a calibration must lie in too), so the
+coordinator never plans with a valve the independent twin would call faulty; the twin keeps the machine file's
+model and is not adapted. It learns only in clean conditions: the supervisor ACTIVE with no fault, the twin not
+alarmed on that rod, one side of the valve open and never inside the deadband's uncertain zone within the lag's
+memory, the pump not near its limit, the rod not in its stroke cushions. A sensor fault on a rod resets its
+sections to the starting model (what the fault may have taught is forgotten).
+
+No bus, no clock: one small mutable state per rod (like plausibility.RodTwin) and functions over floats.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+from .bounds import Bound
+from .kinematics.cylinders import M3_S_TO_L_MIN
+from .kinematics.geometry import Cylinder
+from .valve import SPOOL_FULL, ValveCharacteristic
+
+
+ONE_SIDED = 0.01
+"""A reading interval counts as one side's when the other side's lagged opening is below this share of it (after a
+reversal the other side's lag decays exponentially, never to exactly zero)."""
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """The learner's noise model and switches (SI units)."""
+
+    enabled: bool = True
+    """Learn online (false: the coordinator plans with the starting model, the machine file's or the
+    calibration's, all the time)."""
+    window_s: float = 0.1
+    """Each observation is the displacement over this long (10 cycles): the readings' noise does not grow with the
+    window while the motion does, so a window carries ten times a cycle's information about the valve."""
+    reading_noise_m: float = 0.00007
+    """Standard deviation of a window's displacement against the model: two readings' noise and quantisation
+    (0.03 mm, 0.05 mm steps: 0.05 mm) and the model's own small errors, with a margin."""
+    gain_walk_per_s: float = 0.002
+    """How fast a section's true gain may wander (1-sigma per sqrt(s)): about 1.5 % a minute, a warming oil."""
+    deadband_walk_permille_per_s: float = 0.2
+    """How fast a section's true deadband may wander (1-sigma per sqrt(s))."""
+    uncertain_margin_permille: float = 5.0
+    """Spools within the deadband's uncertain zone (0 < |s| <= deadband + tolerance + this) are not learned
+    from: there the flow is not yet linear in the spool."""
+    pump_margin: float = 0.9
+    """Cycles whose modelled demand exceeds this share of the pump's flow are not learned from (the true
+    machine's pump may already limit them)."""
+    cushion_m: float = 0.06
+    """Rods within this of a stroke end are not learned from (end cushions slow them whatever the spool)."""
+
+
+BOUNDS: Mapping[str, Bound] = {
+    "window_s": Bound(0.02, 1.0, "a few cycles .. 1 s: longer blurs the lag, shorter learns from noise"),
+    "reading_noise_m": Bound(0.00002, 0.002, "0.02..2 mm: smaller trusts every reading blindly, larger never "
+                                             "learns"),
+    "gain_walk_per_s": Bound(0.0, 0.02, "at most 2 %/sqrt(s): a valve does not change faster than its oil warms"),
+    "deadband_walk_permille_per_s": Bound(0.0, 2.0, "at most 2 ‰/sqrt(s)"),
+    "uncertain_margin_permille": Bound(0.0, 50.0, "0..5 % of the spool travel beyond the deadband tolerance"),
+    "pump_margin": Bound(0.5, 1.0, "half to all of the pump's flow"),
+    "cushion_m": Bound(0.0, 0.2, "0..200 mm: a cylinder's end cushion"),
+}
+"""Hard bounds of the learner's settings (gateway.bounds); what it learns is bounded by the twin's tolerances."""
+
+
+@dataclass
+class SideEstimate:
+    """One direction of one valve section: the learned (gain, deadband) and their 2x2 covariance."""
+
+    gain: float
+    deadband_permille: float
+    p_gg: float
+    p_gd: float
+    p_dd: float
+
+
+@dataclass
+class RodLearner:
+    """One rod's learner: the lagged features of each valve side and the two sides' estimates."""
+
+    cylinder: Cylinder
+    nominal_full_l_min: float
+    """The machine file's flow at full spool (the gain's reference, as in a calibration file)."""
+    nominal_deadband_permille: float
+    start: tuple[tuple[float, float], tuple[float, float]]
+    """(gain, deadband) per side (extend, retract) to start from and to reset to: the calibration's, or nominal."""
+    prior_sd: tuple[float, float] = (0.04, 6.0)
+    """The starting model's spread: (gain, deadband ‰) 1-sigma."""
+    sides: list[SideEstimate] = field(default_factory=list)
+    lagged: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    """Lagged features: extend |s|/1000, extend open, retract |s|/1000, retract open."""
+    integral: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    """The features integrated over the window so far (s)."""
+    clean: bool = False
+    """Every cycle of the window so far was fit to learn from."""
+    clean_since_s: float | None = None
+    """Since when no spool lay in the uncertain zone (None: one does now)."""
+    reading_m: float | None = None
+    """The reading the window began with, where its displacement is measured from."""
+    window_start_s: float = 0.0
+    """When that reading came."""
+    updates: int = 0
+    """Observations learned from (informative)."""
+    decay_dt_s: float = -1.0
+    decay: float = 0.0
+
+
+def learners(cylinders: Sequence[Cylinder], nominal: Sequence[ValveCharacteristic],
+             start: Sequence[ValveCharacteristic], gain_tol: float, deadband_tol: float) -> tuple[RodLearner, ...]:
+    """One learner per rod, starting from `start` (the coordinator's valves), gains relative to `nominal`; the
+    prior spread is half the twin's tolerance (what a section of the right type may differ by)."""
+    out = []
+    for cyl, nom, st in zip(cylinders, nominal, start):
+        sides = tuple((st.side(sign)[0] / nom.flow_at_full_l_min, st.side(sign)[1]) for sign in (1.0, -1.0))
+        learner = RodLearner(cyl, nom.flow_at_full_l_min, nom.deadband_permille, sides,  # type: ignore[arg-type]
+                             prior_sd=(gain_tol / 2.0, deadband_tol / 2.0))
+        reset(learner)
+        out.append(learner)
+    return tuple(out)
+
+
+def reset(learner: RodLearner) -> None:
+    """Back to the starting model and its prior spread (after a fault, and at start)."""
+    gain_sd, deadband_sd = learner.prior_sd
+    learner.sides = [SideEstimate(g, d, gain_sd ** 2, 0.0, deadband_sd ** 2) for g, d in learner.start]
+    learner.lagged = [0.0, 0.0, 0.0, 0.0]
+    learner.integral = [0.0, 0.0, 0.0, 0.0]
+    learner.clean, learner.clean_since_s, learner.reading_m = False, None, None
+
+
+def valve(learner: RodLearner, min_flow_l_min: float) -> ValveCharacteristic:
+    """The section's characteristic as learned so far (per direction)."""
+    ext, ret = learner.sides
+    f = learner.nominal_full_l_min
+    return ValveCharacteristic(ext.gain * f, ext.deadband_permille, min_flow_l_min,
+                               retract_flow_at_full_l_min=ret.gain * f, retract_deadband_permille=ret.deadband_permille)
+
+
+def _clamp(side: SideEstimate, nominal_deadband: float, gain_tol: float, deadband_tol: float) -> None:
+    side.gain = min(max(side.gain, 1.0 - gain_tol), 1.0 + gain_tol)
+    side.deadband_permille = min(max(side.deadband_permille, nominal_deadband - deadband_tol),
+                                 nominal_deadband + deadband_tol)
+
+
+def step(learner: RodLearner, cfg: AdaptConfig, lag_s: float, gain_tol: float, deadband_tol: float, dt_s: float,
+         spool_permille: float, reading_m: float | None, now_s: float, fit: bool) -> bool:
+    """Advance one rod's learner by a cycle of dt_s in which spool_permille was held; learn from reading_m (the
+    rod's new reading this cycle, None if none came) when every cycle since the last reading was `fit` (the
+    caller's conditions: ACTIVE, no fault, no twin alarm, pump margin) and clean here. True if it learned."""
+    s = spool_permille
+    zone = learner.nominal_deadband_permille + deadband_tol + cfg.uncertain_margin_permille
+    if s != 0.0 and abs(s) <= zone:
+        learner.clean_since_s = None
+    elif learner.clean_since_s is None:
+        learner.clean_since_s = now_s
+    cyl = learner.cylinder
+    if reading_m is not None and (cyl.stroke_m - reading_m < cfg.cushion_m or reading_m < cfg.cushion_m):
+        fit = False
+    if dt_s > 0.0:
+        if dt_s != learner.decay_dt_s:
+            learner.decay_dt_s, learner.decay = dt_s, math.exp(-dt_s / lag_s)
+        decay = learner.decay
+        tail = lag_s * (1.0 - decay)
+        lagged, integral = learner.lagged, learner.integral
+        a = abs(s) / SPOOL_FULL
+        open_k = 0 if s > 0.0 else 2 if s < 0.0 else -1
+        for k in range(4):                  # the exact integral of a first-order lag toward a held target
+            w = (a if k % 2 == 0 else 1.0) if k // 2 * 2 == open_k else 0.0
+            u0 = lagged[k]
+            integral[k] += w * dt_s + (u0 - w) * tail
+            lagged[k] = w + (u0 - w) * decay
+    settled = learner.clean_since_s is not None and now_s - learner.clean_since_s >= 4.0 * lag_s - 1e-9
+    learner.clean = learner.clean and fit and settled
+    if reading_m is None:
+        return False
+    if learner.reading_m is not None and now_s - learner.window_start_s < cfg.window_s - 1e-9:
+        return False
+    learned = learner.reading_m is not None and learner.clean and _update(learner, cfg, gain_tol, deadband_tol,
+                                                                         reading_m - learner.reading_m)
+    learner.reading_m, learner.window_start_s = reading_m, now_s
+    learner.integral = [0.0, 0.0, 0.0, 0.0]
+    learner.clean = True
+    return learned
+
+
+def _update(learner: RodLearner, cfg: AdaptConfig, gain_tol: float, deadband_tol: float, moved_m: float) -> bool:
+    """One EKF update of the side that was open since the last reading (none if both or neither were)."""
+    i1, i0, r1, r0 = learner.integral
+    if i0 + r0 <= 1e-9 or min(i0, r0) > ONE_SIDED * (i0 + r0):
+        return False
+    k = 0 if i0 > r0 else 1
+    u1, u0 = (i1, i0) if k == 0 else (r1, r0)
+    area = learner.cylinder.piston_area_m2 if k == 0 else learner.cylinder.annulus_area_m2
+    sign = 1.0 if k == 0 else -1.0
+    side = learner.sides[k]
+    g, d = side.gain, side.deadband_permille
+    f = learner.nominal_full_l_min
+    to_m = sign / (M3_S_TO_L_MIN * area)
+    span = SPOOL_FULL - d
+    lin = SPOOL_FULL * u1 - d * u0
+    predicted = to_m * g * f * lin / span
+    hg = to_m * f * lin / span
+    hd = to_m * g * f * SPOOL_FULL * (u1 - u0) / (span * span)
+    side.p_gg += cfg.gain_walk_per_s ** 2 * u0          # the walk accrues while the side is open (u0: its time)
+    side.p_dd += cfg.deadband_walk_permille_per_s ** 2 * u0
+    pg = side.p_gg * hg + side.p_gd * hd
+    pd = side.p_gd * hg + side.p_dd * hd
+    innov_var = hg * pg + hd * pd + cfg.reading_noise_m ** 2
+    innovation = moved_m - predicted
+    side.gain = g + pg / innov_var * innovation
+    side.deadband_permille = d + pd / innov_var * innovation
+    side.p_gg -= pg * pg / innov_var
+    side.p_gd -= pg * pd / innov_var
+    side.p_dd -= pd * pd / innov_var
+    _clamp(side, learner.nominal_deadband_permille, gain_tol, deadband_tol)
+    learner.updates += 1
+    return True
+
+
+__all__ = ["AdaptConfig", "BOUNDS", "ONE_SIDED", "RodLearner", "SideEstimate", "learners", "reset", "step", "valve"]
