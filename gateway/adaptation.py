@@ -121,18 +121,31 @@ class RodLearner:
     decay: float = 0.0
 
 
+def _sides(valve: ValveCharacteristic, nominal: ValveCharacteristic) -> tuple[tuple[float, float], ...]:
+    return tuple((valve.side(sign)[0] / nominal.flow_at_full_l_min, valve.side(sign)[1]) for sign in (1.0, -1.0))
+
+
 def learners(cylinders: Sequence[Cylinder], nominal: Sequence[ValveCharacteristic],
-             start: Sequence[ValveCharacteristic], gain_tol: float, deadband_tol: float) -> tuple[RodLearner, ...]:
-    """One learner per rod, starting from `start` (the coordinator's valves), gains relative to `nominal`; the
-    prior spread is half the twin's tolerance (what a section of the right type may differ by)."""
+             start: Sequence[ValveCharacteristic], gain_tol: float, deadband_tol: float,
+             learned: Sequence[ValveCharacteristic] | None = None) -> tuple[RodLearner, ...]:
+    """One learner per rod, starting from `learned` (what an earlier run learned) or else `start` (the
+    coordinator's valves: the calibration's or the machine file's), gains relative to `nominal`; a fault resets
+    it to `start`. The prior spread is half the twin's tolerance (what a section of the right type may differ by)."""
     out = []
-    for cyl, nom, st in zip(cylinders, nominal, start):
-        sides = tuple((st.side(sign)[0] / nom.flow_at_full_l_min, st.side(sign)[1]) for sign in (1.0, -1.0))
-        learner = RodLearner(cyl, nom.flow_at_full_l_min, nom.deadband_permille, sides,  # type: ignore[arg-type]
-                             prior_sd=(gain_tol / 2.0, deadband_tol / 2.0))
+    for k, (cyl, nom, st) in enumerate(zip(cylinders, nominal, start)):
+        learner = RodLearner(cyl, nom.flow_at_full_l_min, nom.deadband_permille,
+                             _sides(st, nom), prior_sd=(gain_tol / 2.0, deadband_tol / 2.0))  # type: ignore[arg-type]
         reset(learner)
+        if learned is not None:
+            for side, (g, d) in zip(learner.sides, _sides(learned[k], nom)):
+                side.gain, side.deadband_permille = g, d
         out.append(learner)
     return tuple(out)
+
+
+def learned_sides(all_learners: Sequence[RodLearner]) -> tuple[tuple[tuple[float, float], ...], ...]:
+    """What the learners hold, per rod and direction (extend, retract): (gain, deadband ‰) for the learned file."""
+    return tuple(tuple((s.gain, s.deadband_permille) for s in learner.sides) for learner in all_learners)
 
 
 def reset(learner: RodLearner) -> None:
@@ -233,4 +246,5 @@ def _update(learner: RodLearner, cfg: AdaptConfig, gain_tol: float, deadband_tol
     return True
 
 
-__all__ = ["AdaptConfig", "BOUNDS", "ONE_SIDED", "RodLearner", "SideEstimate", "learners", "reset", "step", "valve"]
+__all__ = ["AdaptConfig", "BOUNDS", "ONE_SIDED", "RodLearner", "SideEstimate", "learned_sides", "learners", "reset",
+           "step", "valve"]

@@ -283,6 +283,7 @@ def _checked_setup(args: argparse.Namespace, trusted: Collection[int] | None = N
         require_trusted(args.geometry or cfg.machine_file, trusted)
         require_trusted(cfg.calibration_file, trusted)
         require_trusted(cfg.dbc_file, trusted)
+        require_trusted(cfg.learned_file, trusted)
     machine = load_machine(args.geometry or cfg.machine_file)
     problem = config_problem(cfg, machine) or frame_problem(frame_database(cfg), machine)
     if problem is not None:
@@ -400,14 +401,15 @@ def _run_gateway(args: argparse.Namespace) -> int:
     loop."""
     import signal
 
-    from . import runtime
+    from . import learned, runtime
     from .core import GatewayCore
     from .filetrust import trusted_uids
 
     setup_logging(args.log_level)
     cfg, machine = _checked_setup(args, trusted_uids())
     bus_cfg = _bus_config(cfg, args)
-    core = GatewayCore(cfg, machine)
+    core = GatewayCore(cfg, machine, learned=learned.load(cfg.learned_file))
+    saver = learned.Saver(cfg.learned_file)
     log = runtime.FrameLog(args.log, channel=bus_cfg.channel or "can0") if args.log else None
     bus = runtime.open_bus(bus_cfg)
     _check_link(bus, bus_cfg)
@@ -441,8 +443,9 @@ def _run_gateway(args: argparse.Namespace) -> int:
     stats = runtime.LoopStats()
     try:
         stats = runtime.run_realtime(core, bus, log=log, duration_s=args.duration, should_stop=lambda: stop["now"],
-                                     on_cycle=_status)
+                                     on_cycle=lambda c: (_status(c), saver.tick(c)))
     finally:
+        saver.flush(core)
         # however the loop ended (stop, signal, an exception), the valves get neutral with the fail-safe bit
         stop_frames = core.neutral_frames()
         try:
@@ -481,6 +484,9 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout (progress on stderr)")
     _calibration_option(p)
+    p.add_argument("--warm", action="store_true",
+                   help="run each session once unmeasured, then measure it starting from the valves the coordinator "
+                        "learned (as gateway run's learned_file carries them into the next start)")
     p.add_argument("--twin", nargs="?", type=int, const=TWIN_DEFAULT_PORT, metavar="PORT",
                    help="serve the live twin view on 127.0.0.1:PORT (default %(const)s) while the bench runs, in "
                         "real time (implies --clock real)")
@@ -521,7 +527,7 @@ def run_bench_command(args: argparse.Namespace) -> int:
         return run_bench(args.sessions or list(SESSIONS), out_dir=out, clock="real" if viewer else args.clock,
                          log=not args.no_log, plots=not args.no_plots, as_json=args.json, seed=args.seed,
                          machine_file=args.geometry, calibration=calibration,
-                         tap=None if viewer is None else viewer.source)
+                         tap=None if viewer is None else viewer.source, warm=args.warm)
     finally:
         if viewer is not None:
             viewer.stop()

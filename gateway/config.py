@@ -185,6 +185,10 @@ class GatewayConfig:
     calibration_file: str | None = None
     """The calibration file (`gateway calibrate`; docs/calibration.md), resolved against the config file's folder;
     None: the machine file's nominal valves."""
+    learned_file: str | None = None
+    """Where `gateway run` keeps the valves the coordinator learned (gateway.adaptation; calibration format), resolved
+    against the config file's folder: read at start, written at rest (at most once a minute) and at stop; None:
+    every start learns from the calibration's or the machine file's valves."""
     dbc_file: str | None = None
     """The machine's own CAN database (docs/j1939.md), resolved against the config file's folder; None: the packaged
     dbc/lp19_gateway.dbc. It must hold every message and signal the gateway uses under the same names (ids,
@@ -300,7 +304,7 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
                 "loop": LoopConfig, "buttons": ButtonConfig,
                 "coordination": CoordinatorConfig, "estimator": EstimatorConfig, "twin": TwinConfig,
                 "adaptation": AdaptConfig, "safety": Limits}
-    top = {"machine_file", "speed_mode", "calibration_file", "dbc_file"}
+    top = {"machine_file", "speed_mode", "calibration_file", "learned_file", "dbc_file"}
     for key in data:
         if key not in sections and key not in top:
             raise ConfigError(source, key, f"unknown section (known: {', '.join(sorted(set(sections) | top))})")
@@ -321,7 +325,8 @@ def parse_config(data: dict[str, Any], source: str) -> GatewayConfig:
     calibration_file = _file_key(data, "calibration_file", source)
     dbc_file = _file_key(data, "dbc_file", source)
     cfg = GatewayConfig(source=source, machine_file=machine_file, calibration_file=calibration_file,
-                        dbc_file=dbc_file, speed_mode=speed_mode, **built)
+                        learned_file=_file_key(data, "learned_file", source), dbc_file=dbc_file,
+                        speed_mode=speed_mode, **built)
     if dbc_file is not None:
         cfg = _with_dbc(cfg, joystick_set="joystick" in built)
     _check(cfg)

@@ -26,7 +26,7 @@ from . import plausibility as pl
 from . import talkers as tk
 from . import transport as tp
 from .actuators import ACTUATORS
-from .calibration import calibrated_valves
+from .calibration import Calibration, calibrated_valves, twin_problem
 from .codec import (
     ActiveMode, ButtonState, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected,
     RejectReason, SensorFrame, SpeedMode, ValveState,
@@ -40,6 +40,7 @@ from .kinematics import modes
 from .kinematics.geometry import Machine
 
 LOG = logging.getLogger("gateway")
+RxFrame = tuple  # (arbitration id, data, extended) or (arbitration id, data, extended, receive time s)
 REJECT_LOG_INTERVAL_S = 1.0
 """Each reject reason is logged at most once per this interval, with the running count (never silently)."""
 FOREIGN_IDS_LOGGED = 256
@@ -162,6 +163,10 @@ class GatewayCore:
     talkers: dict[safety.Source, tk.TalkerState] = field(
         init=False, default_factory=lambda: {s: tk.TalkerState() for s in safety.Source})
     """Each input's second-talker detector (gateway.talkers), fed every frame of the source that decodes."""
+    learned: Calibration | None = None
+    """What an earlier run learned (the learned file, gateway.learned): the coordinator and its learners start from
+    it; a fault still resets a rod to the calibration's or the machine file's valve. Ignored, with an error line,
+    where it lies beyond the twin's tolerances."""
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -180,6 +185,8 @@ class GatewayCore:
         self.estimators = [CylinderEstimator(est_cfg) for _ in range(n)]
         self.counter_checks = [CounterCheck() for _ in range(n)]
         self.last_sensor: list[tuple[float, float] | None] = [None] * n
+        self.reading_age_s = [0.0] * n
+        """How long before its cycle each rod's latest reading was received (0 without receive times)."""
         self.commanded_rods: tuple[float, ...] = (0.0,) * n
         self.twin_cfg = cfg.twin
         self.rod_models = pl.rod_models(self.machine)
@@ -192,13 +199,24 @@ class GatewayCore:
         self._sent_spools: tuple[int, ...] = (0,) * n
         """The spools of the last valve frames: what the valves hold until this cycle's frames."""
         valves = self.coordinator.valves
+        learned = None
+        if self.learned is not None and cfg.adaptation.enabled:
+            problem = twin_problem(self.learned, self.twin_cfg.gain_tolerance, tol, self.machine)
+            if problem is None:
+                learned = calibrated_valves(self.machine, self.learned)
+            else:
+                LOG.error("%s: not used, the coordinator learns from its starting valves again", problem)
         self.learners = (ad.learners(self.machine.cylinders, [m.valve for m in self.rod_models], valves,
-                                     self.twin_cfg.gain_tolerance, tol) if cfg.adaptation.enabled else ())
+                                     self.twin_cfg.gain_tolerance, tol, learned) if cfg.adaptation.enabled else ())
         """Each rod's online valve learner (gateway.adaptation); empty when [adaptation] enabled = false."""
         self._learned_pending = False
         """Learned since the coordinator last took the learners' valves: it takes them at rest, so that
         a line is planned with one model from its start to its stop (a model changing under the path hold's
         integral would make the CGD wander off the line while the integral unwinds)."""
+        self.learned_version = 0
+        """How often the coordinator has taken learned valves (the shell writes the learned file when it grows)."""
+        if learned is not None:
+            self._apply_learned()
         self.supervisor = safety.SupervisorState()
         self.co_state = co.CoordinatorState()
         self.mode = ActiveMode.COORDINATED
@@ -266,11 +284,12 @@ class GatewayCore:
                   (gw, 0xFF)]
         return [{"can_id": can_id, "can_mask": mask, "extended": True} for can_id, mask in wanted]
 
-    def _receive(self, now_s: float, frames: Iterable[tuple[int, bytes, bool]]) -> list[safety.IntegrityEvent]:
+    def _receive(self, now_s: float, dt_s: float, frames: Iterable[RxFrame]) -> list[safety.IntegrityEvent]:
         """Decode every received frame; count every rejected one; feed sensors to their filters."""
         events: list[safety.IntegrityEvent] = []
         self._js_error = self._js_not_available = False
-        for arbitration_id, data, is_extended in frames:
+        for frame in frames:
+            arbitration_id, data, is_extended = frame[0], frame[1], frame[2]
             self.frames_received += 1
             if is_extended and (arbitration_id >> 16) & 0xFF in _NETWORK_PF and self._network(now_s, arbitration_id,
                                                                                              data):
@@ -301,7 +320,8 @@ class GatewayCore:
                     events.append(safety.integrity_event(safety.Source.JOYSTICK, safety.EventKind.GOOD))
             elif isinstance(d, SensorFrame):
                 self._talker(safety.CYLINDERS[int(d.cylinder)], now_s, d.counter)
-                events.append(self._sensor(now_s, d))
+                age = min(max(now_s - frame[3], 0.0), dt_s) if len(frame) > 3 else 0.0  # type: ignore[misc]
+                events.append(self._sensor(now_s, d, age))
             else:
                 self.counters[RejectReason.OTHER_SOURCE] += 1
         return events
@@ -369,8 +389,9 @@ class GatewayCore:
             LOG.warning("rejected frame %#010x (%s): %s: %s; %d %s so far", arbitration_id,
                         d.message_name or "unknown", d.reason.name, d.detail, self.counters[d.reason], d.reason.name)
 
-    def _sensor(self, now_s: float, d: SensorFrame) -> safety.IntegrityEvent:
-        """Counter check, then the Kalman update; a replayed counter is stale data and is not used."""
+    def _sensor(self, now_s: float, d: SensorFrame, age_s: float = 0.0) -> safety.IntegrityEvent:
+        """Counter check, then the Kalman update; a replayed counter is stale data and is not used. age_s: how long
+        before now_s the frame was received (the twin matches the reading at that time)."""
         i = int(d.cylinder)
         source = safety.CYLINDERS[i]
         result = self.counter_checks[i].check(d.counter)
@@ -383,6 +404,7 @@ class GatewayCore:
             return safety.integrity_event(source, safety.EventKind.OUT_OF_RANGE)
         rod = d.rod_m if self._offsets_m is None else d.rod_m - self._offsets_m[i]
         self.last_sensor[i] = (rod, now_s)
+        self.reading_age_s[i] = age_s
         if not est.initialised:
             est.reset(rod, now_s)
         else:
@@ -465,7 +487,7 @@ class GatewayCore:
             s = spools[i]
             open_speed = 0.0 if s == 0 else self._open_speeds[i][0 if s > 0 else 1]
             verdicts.append(pl.step(twin, cfg, dt_s, targets[i], open_speed, reading, now_s,
-                                    source in latched_sources, self._twin_windows))
+                                    source in latched_sources, self._twin_windows, self.reading_age_s[i]))
         self.twin_verdicts = tuple(verdicts)
         if self.learners:
             self._adapt(now_s, dt_s, spools, targets, latched_sources)
@@ -500,6 +522,7 @@ class GatewayCore:
 
     def _apply_learned(self) -> None:
         """The coordinator with the learners' valves (the twin keeps the machine file's)."""
+        self.learned_version += 1
         min_flow = self.rod_models[0].valve.min_flow_l_min
         self.coordinator = self.coordinator.with_valves(tuple(ad.valve(learner, min_flow)
                                                               for learner in self.learners))
@@ -533,8 +556,10 @@ class GatewayCore:
         except (ArithmeticError, ValueError):
             return co.reset(self.co_state), None, False
 
-    def step(self, now_s: float, frames: Iterable[tuple[int, bytes, bool]]) -> list[Frame]:
-        """One gateway cycle at time now_s (s, monotonic) with the frames received since the last one."""
+    def step(self, now_s: float, frames: Iterable[RxFrame]) -> list[Frame]:
+        """One gateway cycle at time now_s (s, monotonic) with the frames received since the last one: (id, data,
+        extended), or with the receive time on now_s's clock as a fourth item (the twin then matches each reading
+        at the time it arrived instead of the cycle's: a late cycle or a late sensor cannot look like motion)."""
         if not math.isfinite(now_s):
             return self._clock_fault(now_s)
         clock_ok = self.last_cycle_s is None or now_s >= self.last_cycle_s
@@ -546,7 +571,7 @@ class GatewayCore:
             self.claim, self._claim_out = addressing.start(self.claim.preferred, self.name, now_s)
         for est in self.estimators:
             est.predict(dt)
-        events = self._receive(now_s, frames)
+        events = self._receive(now_s, dt, frames)
         self.claim = addressing.tick(self.claim, now_s)
         self._check_twin(now_s, dt)
         pose = self._pose()

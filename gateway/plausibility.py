@@ -187,12 +187,19 @@ def _window(twin: RodTwin, cycles: int) -> tuple[float, float]:
     return twin.cum_residual_m - old_r, twin.cum_allowance_m - old_a
 
 
+def _moved(v0_m_s: float, v_target_m_s: float, lag_s: float, t_s: float) -> float:
+    """How far a rod moves in t_s from velocity v0 under the first-order lag toward v_target."""
+    return v_target_m_s * t_s + (v0_m_s - v_target_m_s) * lag_s * (1.0 - math.exp(-t_s / lag_s))
+
+
 def step(twin: RodTwin, cfg: TwinConfig, dt_s: float, v_target_m_s: float, open_speed_m_s: float,
-         reading_m: float | None, now_s: float, latched: bool, windows: tuple[int, int, int]) -> RodVerdict:
+         reading_m: float | None, now_s: float, latched: bool, windows: tuple[int, int, int],
+         reading_age_s: float = 0.0) -> RodVerdict:
     """Advance one rod's twin by a cycle of dt_s in which its spool was held: v_target_m_s the velocity it asks
     for, open_speed_m_s the deadband's speed uncertainty (0 with the valve closed: RodModel.deadband_speed_m_s);
     reading_m the rod's new integrity-checked reading of this cycle, None if no frame came; windows from
-    window_cycles()."""
+    window_cycles(); reading_age_s how long before now_s the reading arrived (0..dt_s): it is matched with the
+    displacement predicted up to then, and the rest of the cycle's waits for the next reading."""
     v0 = twin.v_model_m_s
     if dt_s > 0.0:
         if dt_s != twin.decay_dt_s:
@@ -214,8 +221,13 @@ def step(twin: RodTwin, cfg: TwinConfig, dt_s: float, v_target_m_s: float, open_
                              + cfg.lag_tolerance_s * abs(v1 - v0))
     twin.unmatched_m += moved
     if reading_m is not None:
-        twin.cum_residual_m += (reading_m - twin.reading_m) - twin.unmatched_m
-        twin.reading_m, twin.unmatched_m = reading_m, 0.0
+        after = 0.0
+        if 0.0 < reading_age_s < dt_s:
+            after = moved - _moved(v0, v_target_m_s, cfg.lag_s, dt_s - reading_age_s)
+        elif reading_age_s >= dt_s > 0.0:
+            after = moved
+        twin.cum_residual_m += (reading_m - twin.reading_m) - (twin.unmatched_m - after)
+        twin.reading_m, twin.unmatched_m = reading_m, after
     h = twin.history
     h.append((twin.cum_residual_m, twin.cum_allowance_m))
     n_short, _, n_long = windows

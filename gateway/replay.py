@@ -23,7 +23,8 @@ class Cycle:
     """One recorded cycle: its time, the frames received before it, the frames it sent."""
 
     t_s: float
-    received: tuple[tuple[int, bytes, bool], ...]
+    received: tuple[tuple[int, bytes, bool, float], ...]
+    """(id, data, extended, receive time): the core matches each reading at its receive time, as it did live."""
     sent: tuple[tuple[int, bytes], ...]
 
 
@@ -54,7 +55,7 @@ class ReplayResult:
 def cycles_of(frames: Iterable[LoggedFrame]) -> list[Cycle]:
     """Split a log into cycles: the received frames up to each run of sent frames, and that run."""
     out: list[Cycle] = []
-    received: list[tuple[int, bytes, bool]] = []
+    received: list[tuple[int, bytes, bool, float]] = []
     sent: list[tuple[int, bytes]] = []
     t_sent = 0.0
     for t, arbitration_id, data, extended, is_rx in frames:
@@ -62,7 +63,7 @@ def cycles_of(frames: Iterable[LoggedFrame]) -> list[Cycle]:
             if sent:
                 out.append(Cycle(t_sent, tuple(received), tuple(sent)))
                 received, sent = [], []
-            received.append((arbitration_id, bytes(data), extended))
+            received.append((arbitration_id, bytes(data), extended, t))
         else:
             if not sent:
                 t_sent = t

@@ -451,6 +451,7 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
     try:
         while not should_stop() and (duration_s is None or clock() - start < duration_s):
             now = clock()
+            wall_offset = time.time() - now     # receive stamps are the interface's (wall clock): onto now's clock
             if last is not None and len(stats.periods_s) < keep_periods:
                 stats.periods_s.append(now - last)
             last = now
@@ -468,7 +469,8 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
                     if log is not None:
                         log.write(msg.timestamp, msg.arbitration_id, bytes(msg.data), True, False)
                     continue
-                received.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id))
+                received.append((msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
+                                 (msg.timestamp or now + wall_offset) - wall_offset))
                 if log is not None:
                     log.write(msg.timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, True)
             stats.frames_in += len(received)
@@ -477,9 +479,8 @@ def run_realtime(core: GatewayCore, bus: can.BusABC, *, log: FrameLog | None = N
                 periodic.stop()   # the address is lost: the kernel must not go on sending from it (J1939-81)
             sent = send_cycle(bus, out, stats, now, periodic)
             if log is not None:
-                wall = time.time()
-                for f in sent:
-                    log.write(wall, f.arbitration_id, f.data, True, False)
+                for f in sent:          # at the cycle's time, so that a replay gives each reading the same age
+                    log.write(now + wall_offset, f.arbitration_id, f.data, True, False)
                 if log.failed is not None and Fault.LOG_FAILED not in core.advisories:
                     core.advisories.add(Fault.LOG_FAILED)
             stats.cycles += 1

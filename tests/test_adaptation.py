@@ -159,3 +159,63 @@ def test_a_sensor_fault_resets_that_rods_learning(machine):
     assert boom.updates > 5 and any(s.gain != 1.0 for s in boom.sides)
     spools = range(-1000, 1001, 25)
     assert _flows(rig.core.coordinator.valves[1], spools) == _flows(machine_valves(machine)[1], spools)
+
+
+def test_the_learned_file_carries_what_was_learned_into_the_next_start(machine, tmp_path):
+    """gateway run's learned file: written when the coordinator took learned valves (atomically, 0640), read at the
+    next start, where the coordinator plans with them from the first cycle; a fault still resets a rod to the
+    machine file's valve, not to the file's."""
+    from gateway import learned
+
+    path = tmp_path / "learned.toml"
+    rig = _active(machine)
+    saver = learned.Saver(str(path), clock=lambda: rig.t)
+    saver.tick(rig.core)
+    rig.run(3.0, JoystickCommand(0.0, 0.6, {ENABLE: 1}))
+    rig.run(0.5, ENABLED)
+    assert saver.tick(rig.core) and path.exists() and (path.stat().st_mode & 0o777) == learned.FILE_MODE
+    before = rig.core.coordinator.valves
+    cal = learned.load(str(path))
+    assert cal is not None
+    warm = GatewayConfig()
+    from gateway.core import GatewayCore
+
+    core = GatewayCore(warm, machine, learned=cal)
+    spools = range(-1000, 1001, 50)
+    for a, b in zip(core.coordinator.valves, before):
+        assert _flows(a, spools) == pytest.approx(_flows(b, spools), rel=1e-5, abs=1e-6)
+    assert all(s.p_gg == pytest.approx((TWIN.gain_tolerance / 2) ** 2) for ln in core.learners for s in ln.sides)
+    assert core.learners[0].start == ((1.0, 80.0), (1.0, 80.0))
+
+
+def test_a_bad_learned_file_is_named_and_not_used(machine, tmp_path, caplog):
+    """A learned file that does not parse, leaves a bound or lies beyond the twin's tolerances: an error line naming
+    the file and the field, and the coordinator starts from the machine file's valves (what it uses without one)."""
+    from gateway import learned
+    from gateway.core import GatewayCore
+
+    nominal = machine_valves(machine)
+    spools = range(-1000, 1001, 50)
+    for text, field in (("format = 1\n[valves.boom.extend]\ngain = 7.0\n", "valves.boom.extend.gain"),
+                        ("format = 1\n[valves.arm.retract]\ngain = 1.2\n", "valves.arm.retract.gain"),
+                        ("not toml ][", "")):
+        path = tmp_path / "learned.toml"
+        path.write_text(text)
+        caplog.clear()
+        core = GatewayCore(GatewayConfig(), machine, learned=learned.load(str(path)))
+        assert any(str(path) in r.getMessage() and field in r.getMessage() for r in caplog.records
+                   if r.levelname == "ERROR"), [r.getMessage() for r in caplog.records]
+        assert all(_flows(v, spools) == _flows(n, spools) for v, n in zip(core.coordinator.valves, nominal))
+    assert learned.load(str(tmp_path / "none.toml")) is None
+
+
+def test_a_learned_file_that_cannot_be_written_stops_the_writing_not_the_loop(machine, tmp_path):
+    from gateway import learned
+
+    rig = _active(machine)
+    saver = learned.Saver(str(tmp_path / "no" / "such" / "dir" / "learned.toml"), clock=lambda: rig.t)
+    saver.tick(rig.core)
+    rig.run(3.0, JoystickCommand(0.0, 0.6, {ENABLE: 1}))
+    rig.run(0.5, ENABLED)
+    assert not saver.tick(rig.core) and saver.failed
+    assert not saver.flush(rig.core)

@@ -174,3 +174,34 @@ def test_the_twin_rests_quiet_on_a_healthy_machine_with_its_model_mismatch(machi
             worst = max(worst, max(v.ratio for v in rig.core.twin_verdicts))
     assert worst < 0.8, worst
     print(f"healthy approach and return: largest residual / allowance {worst:.2f}")
+
+
+def _late_cycles_run(use_age: bool) -> float:
+    """A rod at 0.15 m/s (exactly as modelled), its sensor sampled and sent every 10 ms on its own clock; the
+    gateway's cycles come late now and then (28, 43, 3 ms apart, as in a loaded HIL guest) and take the newest
+    reading received by then. The largest twin ratio of the run."""
+    cfg = pl.TwinConfig()
+    windows = pl.window_cycles(cfg, 0.01)
+    twin = pl.RodTwin(v_model_m_s=0.15)
+    v = 0.15
+    gaps = [0.010] * 20 + [0.028, 0.043, 0.003, 0.010, 0.021, 0.006] * 20
+    t, worst = 0.0, 0.0
+    for dt in gaps:
+        t_next = t + dt
+        sample_t = math.floor((t_next - 0.0037) / 0.010) * 0.010 + 0.0037       # the sensor's own 10 ms phase
+        reading, age = (v * sample_t, t_next - sample_t) if sample_t > t else (None, 0.0)
+        verdict = pl.step(twin, cfg, dt, v, 0.0, reading, t_next, False, windows, age if use_age else 0.0)
+        worst = max(worst, verdict.ratio)
+        t = t_next
+    return worst
+
+
+def test_a_reading_is_matched_at_its_receive_time_so_late_cycles_raise_nothing():
+    """No false alarm from real-time jitter. A HIL approach failed first time with NOT_RESPONDING_BOOM at 7.91 m: the
+    guest's late cycles took readings up to 19 ms old as if sampled at the cycle, on top of the model mismatch's
+    0.65 of the threshold. Matched at their receive time the residual here is zero; matched at the cycle's time
+    the same run shows v x the reading's age, a fifth of the way to an alarm from timing alone."""
+    with_age, without = _late_cycles_run(True), _late_cycles_run(False)
+    print(f"largest twin ratio with receive times {with_age:.3f}, with cycle times {without:.3f}")
+    assert with_age < 0.01
+    assert without > 0.2

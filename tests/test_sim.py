@@ -561,13 +561,17 @@ def test_node_fault_clock_starts_on_the_tick_grid_when_the_phase_step_was_late(m
 
 
 def test_node_step_is_cheap(machine):
+    """A regression guard, not a benchmark: the node's mean step (1 kHz, sensor and joystick frames included) in
+    thread CPU time, so that other processes' load is taken out (as wall time it failed once at 0.53 ms against
+    0.5 ms on a host loaded by a mutation run and the HIL guest; it takes about 15 us of CPU)."""
     import time
     node = build_node("approach")
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for k in range(2000):
         node.step(k * 0.001)
-    per_step_s = (time.perf_counter() - t0) / 2000
-    assert per_step_s < 0.5e-3
+    per_step_s = (time.thread_time() - t0) / 2000
+    print(f"sim node step: {per_step_s * 1e6:.0f} us thread CPU")
+    assert per_step_s < 0.25e-3
 
 
 # ---- CLI -------------------------------------------------------------------------------------------------------

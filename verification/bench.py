@@ -98,11 +98,14 @@ class SessionResult:
     legs: list[dict[str, Any]] = field(default_factory=list)
     """Per straight leg of a job: time, deviation from its line, heading error, reach, stop distance."""
     trace: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    learned: Any = field(repr=False, default=None)
+    """What the coordinator had learned at the end (gateway.calibration.Calibration, valves only; None without the
+    learner): `--warm` starts the measured run from it, as gateway run's learned file would."""
     """The arrays behind the plots: the true CGD path, spools and extensions, the gateway's cap, state and flags."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly summary (no arrays)."""
-        return {k: v for k, v in self.__dict__.items() if k != "trace"}
+        return {k: v for k, v in self.__dict__.items() if k not in ("trace", "learned")}
 
 
 def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
@@ -118,7 +121,7 @@ def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
 def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim", log_path: Path | None = None,
                 max_duration_s: float = 240.0, seed: int = 0, config: GatewayConfig | None = None,
                 progress: Callable[[str], None] | None = None,
-                tap: Callable[[float, int, bytes, bool], None] | None = None) -> SessionResult:
+                tap: Callable[[float, int, bytes, bool], None] | None = None, learned: Any = None) -> SessionResult:
     """Run one session to the end of its operator script (or max_duration_s) and measure it; tap (the twin
     view's) sees every frame the gateway received and sent, at its session time."""
     from sim.scenarios import build_node
@@ -128,7 +131,7 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
     config = replace(config or GatewayConfig(), speed_mode=speed_mode)
     if name in SERVICE_SESSIONS:          # its spool levels are designed through the starting model: nothing learned
         config = replace(config, adaptation=replace(config.adaptation, enabled=False))
-    core = GatewayCore(config, machine)
+    core = GatewayCore(config, machine, learned=learned)
     node = build_node(scenario, machine=machine, seed=seed, trace_period_s=0.01, db=frame_database(config))
     rig = Lockstep(core, node, sim_step_s=SIM_STEP_S, name="lp19-bench")
     log = FrameLog(log_path, channel="vcan0", keep_previous=False) if log_path is not None else None
@@ -179,7 +182,12 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
         rig.close()
         if log is not None:
             log.close()
-    return _measure(name, scenario, speed_mode, machine, config, core, node, rec, gw_rx, gw_tx, rig.t, seen_faults)
+    result = _measure(name, scenario, speed_mode, machine, config, core, node, rec, gw_rx, gw_tx, rig.t, seen_faults)
+    if core.learners:
+        from gateway.learned import as_calibration
+
+        result.learned = as_calibration(core, f"<learned in session {name}>")
+    return result
 
 
 def _measure(name: str, scenario: str, speed_mode: str, machine: Machine, config: GatewayConfig,
@@ -391,9 +399,12 @@ def write_plots(results: list[SessionResult], out_dir: Path) -> list[Path]:
 
 def run_bench(sessions: list[str], *, out_dir: Path, clock: str = "sim", log: bool = True, plots: bool = True,
               as_json: bool = False, seed: int = 0, machine_file: str | None = None,
-              calibration: Any = None, tap: Callable[[float, int, bytes, bool], None] | None = None) -> int:
+              calibration: Any = None, tap: Callable[[float, int, bytes, bool], None] | None = None,
+              warm: bool = False) -> int:
     """The main job: run each session, print progress and the summary table, write the log and the plots;
-    with a calibration (gateway.calibration) the gateway runs on the calibrated valves."""
+    with a calibration (gateway.calibration) the gateway runs on the calibrated valves; warm: each session runs
+    once unmeasured and is then measured starting from what the coordinator learned in it (a gateway that has
+    worked this machine before: gateway run's learned file)."""
     machine = load_machine(machine_file)
     config = GatewayConfig(calibration=calibration) if calibration is not None else None
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -402,8 +413,12 @@ def run_bench(sessions: list[str], *, out_dir: Path, clock: str = "sim", log: bo
     for name in sessions:
         log_path = out_dir / f"bench_{name}.log" if log else None
         echo(f"== session {name} ({'simulated' if clock == 'sim' else 'real-time'} clock)")
+        learned = None
+        if warm:
+            learned = run_session(name, machine=machine, clock="sim", seed=seed, config=config).learned
+            echo(f"[{name}] warm: measured from the valves the coordinator learned in one run of it before")
         results.append(run_session(name, machine=machine, clock=clock, log_path=log_path, seed=seed,
-                                   config=config, progress=echo, tap=tap))
+                                   config=config, progress=echo, tap=tap, learned=learned))
     written = write_plots(results, out_dir) if plots else []
     if as_json:
         doc = {"sessions": {r.name: r.as_dict() for r in results}, "plots": [str(p) for p in written],
