@@ -107,6 +107,8 @@ class RodLearner:
     """Lagged features: extend |s|/1000, extend open, retract |s|/1000, retract open."""
     integral: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     """The features integrated over the window so far (s)."""
+    after: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    """This cycle's part of the integral after its reading arrived (0 without receive times)."""
     clean: bool = False
     """Every cycle of the window so far was fit to learn from."""
     clean_since_s: float | None = None
@@ -154,6 +156,7 @@ def reset(learner: RodLearner) -> None:
     learner.sides = [SideEstimate(g, d, gain_sd ** 2, 0.0, deadband_sd ** 2) for g, d in learner.start]
     learner.lagged = [0.0, 0.0, 0.0, 0.0]
     learner.integral = [0.0, 0.0, 0.0, 0.0]
+    learner.after = [0.0, 0.0, 0.0, 0.0]
     learner.clean, learner.clean_since_s, learner.reading_m = False, None, None
 
 
@@ -172,10 +175,12 @@ def _clamp(side: SideEstimate, nominal_deadband: float, gain_tol: float, deadban
 
 
 def step(learner: RodLearner, cfg: AdaptConfig, lag_s: float, gain_tol: float, deadband_tol: float, dt_s: float,
-         spool_permille: float, reading_m: float | None, now_s: float, fit: bool) -> bool:
+         spool_permille: float, reading_m: float | None, now_s: float, fit: bool,
+         reading_age_s: float = 0.0) -> bool:
     """Advance one rod's learner by a cycle of dt_s in which spool_permille was held; learn from reading_m (the
-    rod's new reading this cycle, None if none came) when every cycle since the last reading was `fit` (the
-    caller's conditions: ACTIVE, no fault, no twin alarm, pump margin) and clean here. True if it learned."""
+    rod's new reading this cycle, None if none came; received reading_age_s before now_s, like the twin matches
+    it) when every cycle of the window was `fit` (the caller's conditions: ACTIVE, no fault, no twin alarm, pump
+    margin) and clean here. True if it learned."""
     s = spool_permille
     zone = learner.nominal_deadband_permille + deadband_tol + cfg.uncertain_margin_permille
     if s != 0.0 and abs(s) <= zone:
@@ -190,24 +195,31 @@ def step(learner: RodLearner, cfg: AdaptConfig, lag_s: float, gain_tol: float, d
             learner.decay_dt_s, learner.decay = dt_s, math.exp(-dt_s / lag_s)
         decay = learner.decay
         tail = lag_s * (1.0 - decay)
-        lagged, integral = learner.lagged, learner.integral
+        lagged, integral, after = learner.lagged, learner.integral, learner.after
+        age = min(reading_age_s, dt_s) if reading_m is not None else 0.0
+        late = lag_s * (math.exp(-(dt_s - age) / lag_s) - decay) if age > 0.0 else 0.0
         a = abs(s) / SPOOL_FULL
         open_k = 0 if s > 0.0 else 2 if s < 0.0 else -1
         for k in range(4):                  # the exact integral of a first-order lag toward a held target
             w = (a if k % 2 == 0 else 1.0) if k // 2 * 2 == open_k else 0.0
             u0 = lagged[k]
             integral[k] += w * dt_s + (u0 - w) * tail
+            after[k] = w * age + (u0 - w) * late      # the part after the reading arrived: the next window's
             lagged[k] = w + (u0 - w) * decay
+    else:
+        learner.after = [0.0, 0.0, 0.0, 0.0]
     settled = learner.clean_since_s is not None and now_s - learner.clean_since_s >= 4.0 * lag_s - 1e-9
     learner.clean = learner.clean and fit and settled
     if reading_m is None:
         return False
-    if learner.reading_m is not None and now_s - learner.window_start_s < cfg.window_s - 1e-9:
+    at_s = now_s - min(reading_age_s, dt_s)
+    if learner.reading_m is not None and at_s - learner.window_start_s < cfg.window_s - 1e-9:
         return False
+    learner.integral = [x - y for x, y in zip(learner.integral, learner.after)]
     learned = learner.reading_m is not None and learner.clean and _update(learner, cfg, gain_tol, deadband_tol,
                                                                          reading_m - learner.reading_m)
-    learner.reading_m, learner.window_start_s = reading_m, now_s
-    learner.integral = [0.0, 0.0, 0.0, 0.0]
+    learner.reading_m, learner.window_start_s = reading_m, at_s
+    learner.integral = list(learner.after)
     learner.clean = True
     return learned
 

@@ -514,7 +514,8 @@ class GatewayCore:
             reading = last[0] if last is not None and last[1] == now_s else None
             verdict = self.twin_verdicts[i]
             learned |= ad.step(learner, cfg, twin.lag_s, twin.gain_tolerance, twin.deadband_tolerance_permille,
-                               dt_s, float(spools[i]), reading, now_s, fit and not verdict.alarm)
+                               dt_s, float(spools[i]), reading, now_s, fit and not verdict.alarm,
+                               self.reading_age_s[i])
         self._learned_pending |= learned
         if self._learned_pending and self.co_state.line is None:
             self._learned_pending = False

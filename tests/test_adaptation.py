@@ -219,3 +219,40 @@ def test_a_learned_file_that_cannot_be_written_stops_the_writing_not_the_loop(ma
     rig.run(0.5, ENABLED)
     assert not saver.tick(rig.core) and saver.failed
     assert not saver.flush(rig.core)
+
+
+def test_late_cycles_do_not_bias_what_is_learned(machine):
+    """The gateway's cycles 3-43 ms apart (a loaded real-time host), the sensor on its own 10 ms clock: each reading
+    matched at its receive time (the cycle split where it arrived, the rest carried into the next window), the
+    section is learned as well as on a steady clock (0.3 %, 1 ‰)."""
+    nominal = machine_valves(machine)[1]
+    true = ValveCharacteristic(nominal.flow_at_full_l_min * 1.05, 90.0)
+    cyl = machine.cylinders[1]
+    learner = _learner(machine)
+    lag, cfg = 0.060, ad.AdaptConfig()
+    gaps = [0.010, 0.028, 0.043, 0.003, 0.010, 0.021, 0.006, 0.009]
+    x = v = t = 0.0
+    x = 0.3
+    sample_x, sample_t = x, 0.0
+    k = 0
+    for spool, seconds in LEVELS:
+        end = t + seconds
+        while t < end:
+            dt = gaps[k % len(gaps)]
+            k += 1
+            n_sub = max(1, round(dt / 0.001))
+            for _ in range(n_sub):                      # the true rod, 1 ms steps; a sample every 10 ms
+                target = velocity_for_flow_m_s(cyl, true.flow_l_min(spool))
+                h = dt / n_sub
+                d = math.exp(-h / lag)
+                x += target * h + (v - target) * lag * (1.0 - d)
+                v = target + (v - target) * d
+                t += h
+                if math.floor(t / 0.010 + 1e-9) > math.floor(sample_t / 0.010 + 1e-9):
+                    sample_x, sample_t = x, t
+            fresh = t - sample_t < dt
+            ad.step(learner, cfg, lag, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille, dt, spool,
+                    sample_x if fresh else None, t, True, t - sample_t)
+    for side in learner.sides:
+        assert side.gain == pytest.approx(1.05, abs=0.003)
+        assert side.deadband_permille == pytest.approx(90.0, abs=1.0)
