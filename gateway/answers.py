@@ -144,11 +144,17 @@ class NetworkConfig:
                                                    (serial, "serial_number"), (self.unit_number, "unit_number")))
 
 
-def software_fields(dbc_path: str, dbc_version: str, dbc_bytes: bytes) -> tuple[str, str]:
-    """SOFT's fields: the package version, and the DBC the frames follow (name, version, sha256 prefix)."""
+def digest16(data: bytes) -> str:
+    """A file's identity as SOFT and `gateway --version` state it: the first 16 hex digits of its sha256."""
     import hashlib
 
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def software_fields(dbc_path: str, dbc_version: str) -> tuple[str, str]:
+    """SOFT's fields: the package version, and the DBC the frames follow (name, version, sha256 prefix)."""
     from . import __version__
 
-    return (f"lp19-gateway {__version__}",
-            f"DBC {dbc_path.rsplit('/', 1)[-1]} {dbc_version} sha256 {hashlib.sha256(dbc_bytes).hexdigest()[:16]}")
+    with open(dbc_path, "rb") as f:
+        digest = digest16(f.read())
+    return f"lp19-gateway {__version__}", f"DBC {dbc_path.rsplit('/', 1)[-1]} {dbc_version} sha256 {digest}"

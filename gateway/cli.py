@@ -333,14 +333,13 @@ def setup_logging(level: str) -> None:
 
 
 def version_text(machine_file: str | None = None) -> str:
-    """The package version, the packaged DBC's and the machine file's sha256 (what a service report needs)."""
-    import hashlib
-    from importlib import metadata
+    """The package version, the packaged DBC's and the machine file's sha256 (what a service report needs; SOFT
+    states a machine's own DBC, dbc_file, the same way)."""
+    from importlib import metadata, resources
 
     from dbc import DBC_PATH
 
-    from importlib import resources
-
+    from .answers import digest16
     from .kinematics import geometry
 
     try:
@@ -352,9 +351,8 @@ def version_text(machine_file: str | None = None) -> str:
         data = resources.files(geometry.__package__).joinpath(geometry.DEFAULT_MACHINE_FILE).read_bytes()
     else:
         name, data = machine_file, Path(machine_file).read_bytes()
-    dbc = hashlib.sha256(Path(DBC_PATH).read_bytes()).hexdigest()[:16]
-    return (f"lp19-gateway {version}\nDBC {Path(DBC_PATH).name} sha256 {dbc}\n"
-            f"machine file {name} sha256 {hashlib.sha256(data).hexdigest()[:16]}")
+    return (f"lp19-gateway {version}\nDBC {Path(DBC_PATH).name} sha256 {digest16(Path(DBC_PATH).read_bytes())}\n"
+            f"machine file {name} sha256 {digest16(data)}")
 
 
 def _check_link(bus: Any, bus_cfg: Any) -> None:

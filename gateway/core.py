@@ -16,7 +16,6 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Iterable
 
 from . import adaptation as ad
@@ -255,9 +254,8 @@ class GatewayCore:
         self._bam_waiting: deque[tuple[int, bytes]] = deque()
         self._bam_current: tuple[int, bytes] | None = None
         """The broadcast answer (PGN, payload) whose BAM packets are pending; None for DM1's own."""
-        db = self.db.db
-        self._software = answers.software_id(answers.software_fields(
-            str(self.db.dbc_path), db.version or "", Path(self.db.dbc_path).read_bytes()))
+        self._software: bytes | None = None
+        """SOFT's payload, built at the first request for it (it reads the DBC file once more for its hash)."""
         self._component = net.component_id()
         self.names = addressing.NameWatch(cfg.addresses.input_names())
         """The inputs' configured NAMEs against the Address Claimed frames seen (gateway.addressing)."""
@@ -677,6 +675,9 @@ class GatewayCore:
         elif pgn == answers.PGN_DM2:
             payload = dm1_payload(decision.lamps, safety.previously_active_dtcs(self.supervisor))
         elif pgn == answers.PGN_SOFT:
+            if self._software is None:
+                self._software = answers.software_id(answers.software_fields(str(self.db.dbc_path),
+                                                                             self.db.db.version or ""))
             payload = self._software
         elif pgn == answers.PGN_CI:
             payload = self._component
