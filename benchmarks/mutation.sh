@@ -46,11 +46,14 @@ tests/test_properties.py::test_timeouts_trip_exactly_above_their_limit" ;;
 tests/test_motion.py tests/test_kinematics_behaviour.py" ;;
     codec)
         MUTATE="gateway/codec.py gateway/frames.py gateway/integrity.py gateway/layout.py"
-        TESTS="tests/test_codec.py tests/test_codec_behaviour.py" ;;
+        TESTS="tests/test_codec.py tests/test_codec_behaviour.py tests/test_valve_profile_behaviour.py" ;;
     core)
         MUTATE="gateway/core.py"
-        TESTS="tests/test_gateway_inputs.py tests/test_gateway_faults.py tests/test_controlled_stop.py
-tests/test_core_behaviour.py" ;;
+        # the Rig tests that reach the network, names, talkers and journal parts of core.py; not test_properties.py
+        # (each run would take minutes) nor the real-time test_gateway_harness.py
+        TESTS="tests/test_core_behaviour.py tests/test_gateway_inputs.py tests/test_gateway_faults.py
+tests/test_controlled_stop.py tests/test_network.py tests/test_input_names.py tests/test_gateway_talkers.py
+tests/test_joystick_interop.py tests/test_state_log.py" ;;
 esac
 WORK="${MUTATION_DIR:-/tmp/lp19-mutation-$TARGET}"
 PY="${PYTHON:-$REPO/.venv/bin/python}"

@@ -590,3 +590,41 @@ def test_the_lever_arms_are_the_rate_of_change_of_the_cylinder_lengths():
         up = cyl.cylinder_lengths(m, t1 + d1, t2 + d1 + d2, cgd + d1 + d2 + dc)[i]
         down = cyl.cylinder_lengths(m, t1 - d1, t2 - d1 - d2, cgd - d1 - d2 - dc)[i]
         assert float(levers[i]) == pytest.approx(float(up - down) / (2 * h), rel=1e-6)
+
+
+# --- the coverage check's worst reach and the dead centre; the condition number of equal links --------------------
+
+def test_a_cylinder_too_short_at_the_far_end_is_named_with_the_far_reach():
+    d = packaged()
+    d["cylinders"]["stand"]["stroke_mm"] = 1000                    # the stand's hinges are furthest apart at 8 m
+    e = config_error(d)
+    assert e.field == "cylinders.stand"
+    assert e.problem == ("over the approach 3.8-8 m the hinges are 1859-2942 mm apart, outside the cylinder's "
+                         "1700-2700 mm (worst at reach 8.00 m)")
+
+
+@pytest.mark.parametrize("rod_y_m, retracted_mm, stroke_mm, problem", [
+    # the arm cylinder's line swings through its joint B early in the approach: its lever arm changes sign
+    (1.64, 3300, 800, "the cylinder's lever arm about its joint falls to 3 mm at reach 4.03 m (dead centre below "
+                      "50 mm): move its hinges"),
+    # nearly there at the near end: 40.48 mm, printed to the mm
+    (1.3207, 3000, 800, "the cylinder's lever arm about its joint falls to 40 mm at reach 3.80 m (dead centre below "
+                        "50 mm): move its hinges"),
+])
+def test_a_cylinder_at_or_near_its_dead_centre_over_the_approach_is_named(rod_y_m, retracted_mm, stroke_mm, problem):
+    d = packaged()
+    d["cylinders"]["arm"].update(rod_y_m=rod_y_m, retracted_mm=retracted_mm, stroke_mm=stroke_mm)
+    e = config_error(d)
+    assert (e.field, e.problem) == ("cylinders.arm", problem)
+
+
+def test_equal_links_at_a_right_angle_are_perfectly_conditioned():
+    import dataclasses
+    m = dataclasses.replace(load_machine(), arm_length_m=4.86)           # boom = arm
+    assert float(condition_number(m, 0.3, 0.3 + math.pi / 2)) == pytest.approx(1.0, abs=1e-9)
+    for l2 in (4.86, 4.7):
+        m = dataclasses.replace(load_machine(), arm_length_m=l2)
+        for q2 in (-math.pi / 2, -1.5, -1.2, -0.6):
+            jac = np.array([[-4.86 * math.sin(0.3), -l2 * math.sin(0.3 + q2)],
+                            [4.86 * math.cos(0.3), l2 * math.cos(0.3 + q2)]])
+            assert float(condition_number(m, 0.3, 0.3 + q2)) == pytest.approx(np.linalg.cond(jac), rel=1e-9)
