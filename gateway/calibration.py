@@ -175,6 +175,25 @@ def load_calibration(path: str | Path) -> Calibration:
     return parse_calibration(read_toml(path), str(path))
 
 
+def value_problem(calibration: Calibration) -> ConfigError | None:
+    """A value outside its BOUNDS (or not finite), or None: what the file parser checks, for a calibration built in
+    code (the bench's, the learned valves) too."""
+    values: list[tuple[str, float | None, str]] = [("lag_s", calibration.lag_s, "lag_s")]
+    for name, sides in zip(NAMES, calibration.valves):
+        for direction, side in zip(DIRECTIONS, sides):
+            values += [(f"valves.{name}.{direction}.gain", side.gain, "gain"),
+                       (f"valves.{name}.{direction}.deadband_permille", side.deadband_permille, "deadband_permille")]
+    values += [(f"sensors.{n}.offset_m", v, "offset_m") for n, v in zip(NAMES, calibration.sensor_offsets_m)]
+    values += [(f"pump.{m}_l_min", v, "pump_l_min") for m, v in calibration.pump_l_min]
+    for dotted, v, key in values:
+        if v is None:
+            continue
+        b = BOUNDS[key]
+        if not (math.isfinite(v) and b.lo <= v <= b.hi):
+            return ConfigError(calibration.source, dotted, f"{v:g} is outside {b.lo:g}..{b.hi:g}: {b.why}")
+    return None
+
+
 def twin_problem(calibration: Calibration, gain_tolerance: float, deadband_tolerance_permille: float,
                  machine: Machine) -> ConfigError | None:
     """A calibrated section farther from the machine file than the plausibility twin's tolerances, or None.
@@ -237,4 +256,4 @@ def _quote(text: str) -> str:
 
 
 __all__ = ["BOUNDS", "Calibration", "DIRECTIONS", "Side", "calibrated_valves", "calibration_toml",
-           "load_calibration", "parse_calibration", "side_valve", "twin_problem"]
+           "load_calibration", "parse_calibration", "side_valve", "twin_problem", "value_problem"]

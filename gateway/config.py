@@ -20,7 +20,7 @@ from .adaptation import BOUNDS as ADAPT_BOUNDS
 from .adaptation import AdaptConfig
 from .answers import NetworkConfig
 from .bounds import Bound, dbc_period
-from .calibration import Calibration, load_calibration, twin_problem
+from .calibration import Calibration, load_calibration, twin_problem, value_problem
 from .codec import GatewayDatabase
 from .protocol import JOYSTICK_FULL, NEUTRAL_BAND_RAW, VALVE_PROFILES
 from .coordinator import BOUNDS as COORDINATION_BOUNDS
@@ -481,8 +481,8 @@ def machine_problem(cfg: GatewayConfig, machine: Any) -> ConfigError | None:
     """A setting the machine file makes unsafe (None if none): the slow-down must begin before the stop."""
     limit = machine.limits.singularity_condition
     if cfg.calibration is not None:
-        problem = twin_problem(cfg.calibration, cfg.twin.gain_tolerance, cfg.twin.deadband_tolerance_permille,
-                               machine)
+        problem = value_problem(cfg.calibration) or twin_problem(
+            cfg.calibration, cfg.twin.gain_tolerance, cfg.twin.deadband_tolerance_permille, machine)
         if problem is not None:
             return problem
     if not cfg.coordination.singularity_slow_condition < limit:

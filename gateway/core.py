@@ -25,7 +25,7 @@ from . import plausibility as pl
 from . import talkers as tk
 from . import transport as tp
 from .actuators import ACTUATORS
-from .calibration import Calibration, calibrated_valves, twin_problem
+from .calibration import Calibration, calibrated_valves, twin_problem, value_problem
 from .codec import (
     ActiveMode, ButtonState, CounterCheck, CounterResult, Frame, GatewayDatabase, JoystickFrame, Rejected,
     RejectReason, SensorFrame, SpeedMode, ValveState,
@@ -200,7 +200,8 @@ class GatewayCore:
         valves = self.coordinator.valves
         learned = None
         if self.learned is not None and cfg.adaptation.enabled:
-            problem = twin_problem(self.learned, self.twin_cfg.gain_tolerance, tol, self.machine)
+            problem = value_problem(self.learned) or twin_problem(self.learned, self.twin_cfg.gain_tolerance, tol,
+                                                                  self.machine)
             if problem is None:
                 learned = calibrated_valves(self.machine, self.learned)
             else:
@@ -217,6 +218,8 @@ class GatewayCore:
         if learned is not None:
             self._apply_learned()
         self.supervisor = safety.SupervisorState()
+        self._last_inputs: safety.CycleInputs | None = None
+        """The last cycle's supervisor inputs (a non-finite clock reading is judged with them)."""
         self.co_state = co.CoordinatorState()
         self.mode = ActiveMode.COORDINATED
         self.joystick = _JoystickSeen()
@@ -401,6 +404,8 @@ class GatewayCore:
         if not math.isfinite(d.rod_m):
             return safety.integrity_event(source, safety.EventKind.OUT_OF_RANGE)
         rod = d.rod_m if self._offsets_m is None else d.rod_m - self._offsets_m[i]
+        if not math.isfinite(rod):                      # a non-finite offset (a calibration built in code: CONFIG)
+            return safety.integrity_event(source, safety.EventKind.OUT_OF_RANGE)
         self.last_sensor[i] = (rod, now_s)
         self.reading_age_s[i] = age_s
         if not est.initialised:
@@ -453,11 +458,12 @@ class GatewayCore:
                                               in_stroke=in_stroke, responding=not verdict.alarm,
                                               agrees_with_twin=verdict.agrees,
                                               second_talker=tk.present(self.talkers[src], now_s)))
-        return safety.CycleInputs(now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
-                                  command_finite=command_finite, compute_ok=compute_ok, clock_ok=clock_ok,
-                                  config_ok=self.config_problem is None, address_ok=self.claim.on_preferred,
-                                  can_send=self.claim.may_send, **self._name_check(now_s),
-                                  advisories=frozenset(self.advisories))
+        self._last_inputs = safety.CycleInputs(
+            now_s, joystick, tuple(sensors), tuple(events),  # type: ignore[arg-type]
+            command_finite=command_finite, compute_ok=compute_ok, clock_ok=clock_ok,
+            config_ok=self.config_problem is None, address_ok=self.claim.on_preferred, can_send=self.claim.may_send,
+            **self._name_check(now_s), advisories=frozenset(self.advisories))
+        return self._last_inputs
 
     def _name_check(self, now_s: float) -> dict[str, frozenset[safety.Source] | bool]:
         """The supervisor's name_faults and names_pending; each problem's line once in the journal."""
@@ -716,8 +722,11 @@ class GatewayCore:
                                 for k, (_, f) in enumerate(self.pending_tp))
 
     def _clock_fault(self, now_s: float) -> list[Frame]:
-        """A non-finite clock reading: nothing can be timed, so NOT_FINITE, neutral, and the frames wait."""
-        inputs = safety.CycleInputs(now_s, command_finite=False)
+        """A non-finite clock reading: nothing can be timed, so NOT_FINITE, neutral, and the frames wait. The inputs
+        are the last cycle's as they were then (a bad time stamp says nothing about them: no timeouts)."""
+        last = self._last_inputs
+        inputs = (safety.CycleInputs(now_s, command_finite=False) if last is None else
+                  dataclasses.replace(last, now_s=now_s, events=(), command_finite=False))
         self.supervisor, decision = safety.step(self.supervisor, inputs, self.config.safety)
         self.co_state = co.reset(self.co_state)
         self.commanded_rods = (0.0,) * len(ACTUATORS)

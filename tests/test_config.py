@@ -156,3 +156,25 @@ def test_every_default_lies_inside_its_bounds():
 
     for section, obj, table in BOUNDED(GatewayConfig()):
         bounds.check(obj, table, section, "<defaults>")
+
+
+def test_a_calibration_built_in_code_is_bounded_like_a_file(machine):
+    """A Calibration made in code (not parsed) with a non-finite offset or gain: a CONFIG fault naming the field,
+    and the cycle neither raises nor moves (it used to raise ValueError from the estimator's reset)."""
+    import math
+
+    from gateway.calibration import Calibration, Side
+    from gateway.codec import SensorStatus
+    from gateway.core import GatewayCore
+    from gateway.safety import Fault, State
+
+    nominal = (Side(), Side())
+    for cal, field in ((Calibration(sensor_offsets_m=(math.nan, 0.0, 0.0)), "sensors.boom.offset_m"),
+                       (Calibration(valves=((Side(math.nan), Side()), nominal, nominal)), "valves.boom.extend.gain")):
+        core = GatewayCore(GatewayConfig(calibration=cal), machine)
+        assert core.config_problem is not None and core.config_problem.field == field
+        frames = [core.db.encode_sensor(i, 0.5, SensorStatus.OK, 0) for i in range(3)]
+        for k in range(20):
+            out = core.step(k * 0.01, [(f.arbitration_id, f.data, True) for f in frames])
+        assert core.report.state is State.FAULT and Fault.CONFIG in core.report.active_faults
+        assert all(s == 0 for s in core.report.spool_permille) and out
