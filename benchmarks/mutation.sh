@@ -2,7 +2,7 @@
 # Mutation testing of the motion path with mutmut 3 (issues 5 and 18), without touching the repo's config files.
 #
 #   bash benchmarks/mutation.sh [TARGET] [NAME ...]   # TARGET: safety (default), coordinator, valve, estimator,
-#                                                     # kinematics, codec, core; NAMEs: only these mutants
+#                                                     # kinematics, codec, core, adaptation; NAMEs: only these
 #   MUTATION_SCALE=0.25 bash benchmarks/mutation.sh   # fewer hypothesis examples per test run (faster)
 #
 # Each target names the module(s) mutated and the tests run against the mutants (the selection that makes
@@ -19,7 +19,7 @@ set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 TARGET=safety
 case "${1:-}" in
-    safety|coordinator|valve|estimator|kinematics|codec|core) TARGET="$1"; shift ;;
+    safety|coordinator|valve|estimator|kinematics|codec|core|adaptation) TARGET="$1"; shift ;;
 esac
 # MUTATE: globs for only_mutate; TESTS: the pytest selection run against each mutant (files are copied).
 case "$TARGET" in
@@ -47,6 +47,10 @@ tests/test_motion.py tests/test_kinematics_behaviour.py" ;;
     codec)
         MUTATE="gateway/codec.py gateway/frames.py gateway/integrity.py gateway/layout.py"
         TESTS="tests/test_codec.py tests/test_codec_behaviour.py tests/test_valve_profile_behaviour.py" ;;
+    adaptation)
+        # the learner's own tests: synthetic rods, the rig on the simulated machine, the learned file
+        MUTATE="gateway/adaptation.py gateway/learned.py"
+        TESTS="tests/test_adaptation.py" ;;
     core)
         MUTATE="gateway/core.py"
         # the Rig tests that reach the network, names, talkers and journal parts of core.py; not test_properties.py

@@ -31,10 +31,10 @@ def _learner(machine, section: int = 1) -> ad.RodLearner:
 
 
 def _drive(learner: ad.RodLearner, true: ValveCharacteristic, cylinder, spools: list[tuple[float, float]],
-           *, fit: bool = True, lag_s: float = 0.060, start_m: float = 0.3) -> int:
+           *, fit: bool = True, lag_s: float = 0.060, start_m: float = 0.3, t0: float = 0.0) -> int:
     """Hold each (spool, seconds) in turn on a rod whose true valve is `true`: its velocity lags the flow's by
-    lag_s, a reading every cycle; the number of observations learned from."""
-    x, v, t, n = start_m, 0.0, 0.0, 0
+    lag_s, a reading every cycle, the clock from t0; the number of observations learned from."""
+    x, v, t, n = start_m, 0.0, t0, 0
     decay = math.exp(-DT / lag_s)
     for spool, seconds in spools:
         for _ in range(round(seconds / DT)):
@@ -256,3 +256,213 @@ def test_late_cycles_do_not_bias_what_is_learned(machine):
     for side in learner.sides:
         assert side.gain == pytest.approx(1.05, abs=0.003)
         assert side.deadband_permille == pytest.approx(90.0, abs=1.0)
+
+
+# --- what the mutation run of gateway/adaptation.py and gateway/learned.py showed untested -----------------------
+
+def _true_valve(machine, gain: float = 1.05, deadband: float = 90.0) -> ValveCharacteristic:
+    return ValveCharacteristic(machine_valves(machine)[1].flow_at_full_l_min * gain, deadband)
+
+
+def _sides_of(learner: ad.RodLearner) -> list[tuple[float, float, float, float]]:
+    return [(s.gain, s.deadband_permille, s.p_gg, s.p_dd) for s in learner.sides]
+
+
+def test_a_reset_learner_learns_exactly_as_a_new_one(machine):
+    """After a reset mid-motion (a fault on the rod) nothing of the old motion lingers: fed the same motion, the
+    reset learner ends bit for bit where a new one does (its lagged spool, window and cleanliness all start over),
+    and a new learner's prior is half the twin's tolerance in gain and in deadband."""
+    true, cyl = _true_valve(machine), machine.cylinders[1]
+    fresh = _learner(machine)
+    assert [(s.p_gg, s.p_dd) for s in fresh.sides] == [((TWIN.gain_tolerance / 2) ** 2,
+                                                        (TWIN.deadband_tolerance_permille / 2) ** 2)] * 2
+    used = _learner(machine)
+    _drive(used, true, cyl, [(600.0, 0.7), (-450.0, 0.4)])
+    ad.reset(used)
+    used.updates = 0
+    n_used = _drive(used, true, cyl, LEVELS)
+    n_fresh = _drive(fresh, true, cyl, LEVELS)
+    assert n_used == n_fresh == fresh.updates == used.updates
+    assert _sides_of(used) == _sides_of(fresh)
+
+
+def test_the_deadbands_uncertain_zone_ends_at_its_stated_edge(machine):
+    """Spools up to and including deadband + tolerance + margin (80 + 12 + 5 = 97 ‰) teach nothing; 98 ‰ does."""
+    true, cyl = _true_valve(machine, deadband=85.0), machine.cylinders[1]
+    zone = 80.0 + TWIN.deadband_tolerance_permille + ad.AdaptConfig().uncertain_margin_permille
+    assert _drive(_learner(machine), true, cyl, [(zone, 1.0)]) == 0
+    assert _drive(_learner(machine), true, cyl, [(zone + 1.0, 1.0)]) > 0
+
+
+def test_a_rod_near_either_stroke_end_teaches_nothing(machine):
+    """Within cushion_m (60 mm) of the far end as of the near one; 80 mm from it the learner learns."""
+    true, cyl = _true_valve(machine), machine.cylinders[1]
+    assert _drive(_learner(machine), true, cyl, [(150.0, 1.0)], start_m=cyl.stroke_m - 0.055) == 0
+    assert _drive(_learner(machine), true, cyl, [(-150.0, 1.0)], start_m=cyl.stroke_m - 0.20) > 0
+
+
+def test_a_window_with_both_sides_open_teaches_nothing(machine):
+    """A rod reversing every 40 ms (each 0.1 s window sees both sides open) gives no observation."""
+    true, cyl = _true_valve(machine), machine.cylinders[1]
+    learner = _learner(machine)
+    n = _drive(learner, true, cyl, [(300.0, 0.5)] + [(400.0, 0.04), (-400.0, 0.04)] * 25)
+    before = learner.updates
+    n2 = _drive(learner, true, cyl, [(400.0, 0.04), (-400.0, 0.04)] * 25)
+    assert n == before and n2 == 0 and learner.updates == before
+
+
+def test_the_learner_follows_a_valve_that_changes(machine):
+    """Converged on a section at 1.00 / 80 ‰, the section then turns 4 % stronger (a warming oil), later its
+    deadband 8 ‰ wider: the random walk keeps the learner open, so within a minute (130 windows of motion) it is
+    within 0.5 % of the new gain, and within two minutes 2.5 ‰ of the new deadband (a filter whose uncertainty
+    only shrinks would stay near the old values)."""
+    cyl = machine.cylinders[1]
+    learner = _learner(machine)
+    def work(true: ValveCharacteristic, minutes: float, t0: float) -> int:
+        """Repeat LEVELS (4.8 s each) for this long, the rod back at mid-stroke before each (no cushion)."""
+        n = 0
+        for k in range(round(minutes * 60.0 / 4.8)):
+            learner.reading_m = None                           # each motion starts a window of its own
+            n += _drive(learner, true, cyl, LEVELS, t0=t0 + 10.0 * k)
+        return n
+
+    work(_true_valve(machine, 1.0, 80.0), 0.1, 0.0)
+    assert work(_true_valve(machine, 1.04, 80.0), 1.0, 100.0) > 100
+    for side in learner.sides:
+        assert side.gain == pytest.approx(1.04, abs=0.005)
+        assert side.deadband_permille == pytest.approx(80.0, abs=2.0)
+    work(_true_valve(machine, 1.04, 88.0), 2.0, 1000.0)          # then its deadband wears 8 per mille wider
+    for side in learner.sides:
+        assert side.deadband_permille == pytest.approx(88.0, abs=2.5)
+
+
+def test_a_reading_closes_its_window_at_its_receive_time(machine):
+    """A late cycle (20 ms) whose reading arrived 7 ms before it: the window closes at the reading's time, and the
+    last 7 ms of the lagged spool's integral open the next window (the exact integral of the first-order lag)."""
+    learner = _learner(machine)
+    cfg, lag, s = ad.AdaptConfig(), 0.060, 500.0
+    x, t = 0.3, 0.0
+    for _ in range(40):                                           # settled, a window open
+        t += 0.01
+        x += 0.001
+        ad.step(learner, cfg, lag, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille, 0.01, s, x, t, True)
+    while t - learner.window_start_s < cfg.window_s - 0.015:
+        t += 0.01
+        ad.step(learner, cfg, lag, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille, 0.01, s, None, t, True)
+    u0 = list(learner.lagged)
+    dt, age = 0.020, 0.007
+    t += dt
+    updates = learner.updates
+    ad.step(learner, cfg, lag, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille, dt, s, x + 0.002, t, True, age)
+    assert learner.updates == updates + 1
+    assert learner.window_start_s == pytest.approx(t - age)
+    for k, w in enumerate((s / 1000.0, 1.0, 0.0, 0.0)):           # integral of w + (u0 - w) e^(-tau/lag), last 7 ms
+        tail = w * age + (u0[k] - w) * lag * (math.exp(-(dt - age) / lag) - math.exp(-dt / lag))
+        assert learner.integral[k] == pytest.approx(tail, abs=1e-12)
+        assert learner.after[k] == pytest.approx(tail, abs=1e-12)
+
+
+def test_the_saver_writes_what_is_new_at_most_once_a_minute_and_at_stop(machine, tmp_path):
+    """Nothing new: no write. Newly learned valves: written at once the first time (the header says by whom; read
+    back, the file is its source); after that not within SAVE_EVERY_S of the last write, except by flush (the
+    stop). No path, or no learner (adaptation off): never."""
+    from gateway import learned
+
+    def learn(stick_y: float) -> None:
+        rig.run(2.0, JoystickCommand(0.0, stick_y, {ENABLE: 1}))
+        rig.run(0.3, ENABLED)
+
+    path = tmp_path / "learned.toml"
+    rig = _active(machine)
+    now = {"t": 0.0}
+    saver = learned.Saver(str(path), clock=lambda: now["t"])
+    assert not saver.tick(rig.core) and not path.exists()                      # the start: on file already
+    learn(0.6)
+    now["t"] = 1.0
+    assert saver.tick(rig.core) and path.read_text().startswith("# written by gateway run")
+    assert learned.load(str(path)).source == str(path)
+    assert not saver.tick(rig.core)                                             # nothing new since
+    learn(-0.6)
+    now["t"] = 11.0
+    assert not saver.tick(rig.core)                                             # new, but within the minute
+    assert saver.flush(rig.core)                                                # the stop writes it
+    learn(0.6)
+    now["t"] = 11.0 + learned.SAVE_EVERY_S
+    assert saver.tick(rig.core)
+    assert not learned.Saver(None).flush(rig.core)
+    off = GatewayCore_off(machine)
+    assert not learned.Saver(str(tmp_path / "off.toml")).flush(off) and not (tmp_path / "off.toml").exists()
+
+
+def GatewayCore_off(machine):
+    from gateway.core import GatewayCore
+
+    return GatewayCore(GatewayConfig(adaptation=ad.AdaptConfig(enabled=False)), machine)
+
+
+def test_the_learned_files_journal_lines_name_the_file(machine, tmp_path, caplog):
+    """At start: "none yet" or "starts from the valves learned before", naming the file; a bad file: the error and
+    "not used"; a write that fails: the file, the OS error, and no more attempts."""
+    import logging
+
+    from gateway import learned
+
+    caplog.set_level(logging.INFO, logger="gateway")
+    path = tmp_path / "learned.toml"
+    learned.load(str(path))
+    assert any(str(path) in r.getMessage() and "none yet" in r.getMessage() for r in caplog.records)
+    path.write_text("format = 1\n[valves.boom.extend]\ngain = 1.02\n")
+    caplog.clear()
+    assert learned.load(str(path)) is not None
+    assert any(str(path) in r.getMessage() and "learned before" in r.getMessage() for r in caplog.records)
+    path.write_text("format = 1\n[valves.boom.extend]\ngain = 9.0\n")
+    caplog.clear()
+    assert learned.load(str(path)) is None
+    msgs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(msgs) == 1 and str(path) in msgs[0] and "not used" in msgs[0] and "gain" in msgs[0]
+    rig = _active(machine)
+    bad = tmp_path / "no" / "dir" / "learned.toml"
+    saver = learned.Saver(str(bad), clock=lambda: rig.t + 100.0)
+    saver.tick(rig.core)
+    rig.run(2.0, JoystickCommand(0.0, 0.6, {ENABLE: 1}))
+    rig.run(0.3, ENABLED)
+    caplog.clear()
+    assert not saver.flush(rig.core)
+    msgs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(msgs) == 1 and str(bad) in msgs[0] and "No such file" in msgs[0] and "No such file" in saver.failed
+    rig.run(2.0, JoystickCommand(0.0, -0.6, {ENABLE: 1}))           # more learned: no second attempt, no line
+    rig.run(0.3, ENABLED)
+    caplog.clear()
+    assert not saver.flush(rig.core) and not [r for r in caplog.records if r.levelname == "ERROR"]
+    nowhere = learned.Saver(None)                                   # no learned_file: nothing, however much is new
+    nowhere.tick(rig.core)
+    rig.run(2.0, JoystickCommand(0.0, 0.6, {ENABLE: 1}))
+    rig.run(0.3, ENABLED)
+    assert not nowhere.flush(rig.core)
+
+
+def test_rest_a_repeated_cycle_time_and_a_reset_leave_the_learner_clean(machine):
+    """At rest (spool 0) no window is an observation; a cycle with the same time as the last (dt 0: a stalled
+    clock) changes nothing and raises nothing; a reset puts every running sum back to zero and the estimates to
+    the starting model."""
+    true, cyl = _true_valve(machine), machine.cylinders[1]
+    learner = _learner(machine)
+    assert _drive(learner, true, cyl, [(0.0, 1.0)]) == 0 and learner.updates == 0
+    cfg, args = ad.AdaptConfig(), (0.060, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille)
+    x, t = 0.3, 10.0
+    for _ in range(60):
+        t, x = t + 0.01, x + 0.0015
+        ad.step(learner, cfg, *args, 0.01, 400.0, x, t, True)
+    assert not ad.step(learner, cfg, *args, 0.01, 400.0, None, t + 0.01, True, 0.003)   # no reading: nothing
+    t += 0.01
+    while not ad.step(learner, cfg, *args, 0.01, 400.0, x, t + 0.01, True):          # up to a window's close
+        t, x = t + 0.01, x + 0.0015
+    t += 0.01
+    state = (list(learner.lagged), list(learner.integral), _sides_of(learner), learner.updates)
+    for age in (0.0, 0.004):                                    # the same time again, with and without an age
+        assert not ad.step(learner, cfg, *args, 0.0, 400.0, x, t, True, age)
+    assert (list(learner.lagged), list(learner.integral), _sides_of(learner), learner.updates) == state
+    ad.reset(learner)
+    assert learner.lagged == learner.integral == learner.after == [0.0] * 4
+    assert (learner.clean, learner.clean_since_s, learner.reading_m) == (False, None, None)
+    assert [(s.gain, s.deadband_permille) for s in learner.sides] == list(learner.start)
