@@ -481,23 +481,22 @@ class GatewayCore:
         over the last cycle predict; a rod with a latched fault is also checked for agreement with the twin."""
         cfg = self.twin_cfg
         spools = self._sent_spools
-        targets = pl.target_velocities(self.rod_models, spools, self.machine.hydraulics.pump_capacity_l_min(
-            self.config.diverter))
+        pump_l_min = self.machine.hydraulics.pump_capacity_l_min(self.config.diverter)
+        targets = pl.target_velocities(self.rod_models, spools, pump_l_min)
         latched_sources = {f.source for f in self.supervisor.active}
+        readings = tuple(last[0] if last is not None and last[1] == now_s else None for last in self.last_sensor)
         verdicts = []
         for i, (twin, source) in enumerate(zip(self.twins, safety.CYLINDERS)):
-            last = self.last_sensor[i]
-            reading = last[0] if last is not None and last[1] == now_s else None
             s = spools[i]
             open_speed = 0.0 if s == 0 else self._open_speeds[i][0 if s > 0 else 1]
-            verdicts.append(pl.step(twin, cfg, dt_s, targets[i], open_speed, reading, now_s,
+            verdicts.append(pl.step(twin, cfg, dt_s, targets[i], open_speed, readings[i], now_s,
                                     source in latched_sources, self._twin_windows, self.reading_age_s[i]))
         self.twin_verdicts = tuple(verdicts)
         if self.learners:
-            self._adapt(now_s, dt_s, spools, targets, latched_sources)
+            self._adapt(now_s, dt_s, spools, readings, pump_l_min, latched_sources)
 
-    def _adapt(self, now_s: float, dt_s: float, spools: tuple[int, ...], targets: tuple[float, ...],
-               latched: set[safety.Source]) -> None:
+    def _adapt(self, now_s: float, dt_s: float, spools: tuple[int, ...], readings: tuple[float | None, ...],
+               pump_l_min: float, latched: set[safety.Source]) -> None:
         """Feed each rod's valve learner the cycle's spools and reading (gateway.adaptation); at rest after any
         learning the coordinator takes the valves as learned. A rod with a latched fault is reset to the starting
         model."""
@@ -505,7 +504,7 @@ class GatewayCore:
         fit = self.supervisor.state == safety.State.ACTIVE and not self.supervisor.active
         if fit and any(spools):
             demand = sum(abs(m.valve.flow_l_min(float(s))) for m, s in zip(self.rod_models, spools))
-            fit = demand <= cfg.pump_margin * self.machine.hydraulics.pump_capacity_l_min(self.config.diverter)
+            fit = demand <= cfg.pump_margin * pump_l_min
         learned = False
         for i, (learner, source) in enumerate(zip(self.learners, safety.CYLINDERS)):
             if source in latched:
@@ -514,11 +513,9 @@ class GatewayCore:
                     learner.updates = 0
                     learned = True
                 continue
-            last = self.last_sensor[i]
-            reading = last[0] if last is not None and last[1] == now_s else None
             verdict = self.twin_verdicts[i]
             learned |= ad.step(learner, cfg, twin.lag_s, twin.gain_tolerance, twin.deadband_tolerance_permille,
-                               dt_s, float(spools[i]), reading, now_s, fit and not verdict.alarm,
+                               dt_s, float(spools[i]), readings[i], now_s, fit and not verdict.alarm,
                                self.reading_age_s[i])
         self._learned_pending |= learned
         if self._learned_pending and self.co_state.line is None:
