@@ -24,6 +24,8 @@ the v-th boom valve frame the peer receives is the v-th the gateway sent (the ru
 Modes (all print a table; --json FILE also writes the figures):
   step     lock-step closed loop (simulated clock) records 10^5 cycles of inputs; then core.step is timed
            back-to-back on a replay of them (deterministic: the same decode->...->encode path).
+  paced    the same recorded cycles back to back, then paced at 10 ms with sleep (as the real loop), then with
+           a spin: the host's idle penalty (this machine's VM multiplies a cycle after a sleep by about 4).
   profile  pyinstrument over >= 10^4 replayed ACTIVE cycles: top functions by self time, and an HTML tree.
   virtual  run_realtime on python-can's in-process virtual bus; the peer (SimNode) is a THREAD (the virtual
            bus is in-process only), so the peer's Python work competes for the GIL and shows in the figures.
@@ -326,6 +328,52 @@ def mode_step(args: argparse.Namespace) -> dict[str, Any]:
     best = min(res["runs"], key=lambda x: x["step_cpu_us"]["median"])
     res["best"] = best
     res["pct_core_at_10ms"] = best["cpu_per_cycle_us"] * 1e-6 / NOMINAL_CYCLE_S * 100
+    return res
+
+
+def replay_paced(machine: Machine, inputs: list, wait: str, cycle_s: float = NOMINAL_CYCLE_S) -> np.ndarray:
+    """core.step's CPU time (thread_time, s) per replayed cycle with the rest of each cycle spent as `wait` says:
+    "none" (back to back), "sleep" (time.sleep to the next cycle, as run_realtime) or "spin" (busy until then)."""
+    core = GatewayCore(replace(GatewayConfig(), loop=replace(LoopConfig(), cycle_s=cycle_s)), machine)
+    runtime.freeze_heap()
+    cpu_times = np.empty(len(inputs))
+    tt, mono = time.thread_time, time.monotonic
+    deadline = mono()
+    for i, (t, frames) in enumerate(inputs):
+        c = tt()
+        core.step(t, frames)
+        cpu_times[i] = tt() - c
+        deadline += cycle_s
+        if wait == "sleep":
+            pause = deadline - mono()
+            if pause > 0:
+                time.sleep(pause)
+        elif wait == "spin":
+            while mono() < deadline:
+                pass
+    return cpu_times
+
+
+def mode_paced(args: argparse.Namespace) -> dict[str, Any]:
+    """The host's idle penalty: the same recorded cycles stepped back to back, then paced at the cycle with the
+    thread asleep between them (what run_realtime does), then paced with it spinning. Same code, same inputs:
+    the ratio sleep / back-to-back is what this host adds to a cycle that follows an idle wait (cold caches and
+    TLB after the vCPU halted), so CPU per cycle in real time is only comparable between runs on one host."""
+    machine = load_machine()
+    echo(f"== paced: recording {args.cycles} lock-step cycles, then core.step back to back, paced with sleep, "
+         f"paced with spin ({args.cycles * NOMINAL_CYCLE_S:.0f} s each paced run)")
+    inputs, info = record_lockstep(machine, args.cycles + 500)
+    res: dict[str, Any] = {"closed_loop": info}
+    for wait in ("none", "sleep", "spin", "none"):
+        cpu = replay_paced(machine, inputs, wait)[500:]
+        d = dist(cpu, 1e6)
+        res.setdefault(wait, []).append({"step_cpu_us": d, "mean_us": float(cpu.mean() * 1e6)})
+        echo(f"  {wait:5s}: core.step CPU {fmt(d, 'us', 1)}  mean {cpu.mean() * 1e6:.1f} us")
+    base = min(r["step_cpu_us"]["median"] for r in res["none"])
+    res["idle_penalty"] = res["sleep"][0]["step_cpu_us"]["median"] / base
+    res["spin_ratio"] = res["spin"][0]["step_cpu_us"]["median"] / base
+    echo(f"  idle penalty (sleep / back to back, medians): x{res['idle_penalty']:.2f}; spin / back to back: "
+         f"x{res['spin_ratio']:.2f}; load average at the end {[round(x, 2) for x in os.getloadavg()]}")
     return res
 
 
@@ -898,6 +946,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--cycles", type=int, default=100_000)
     s.add_argument("--repeats", type=int, default=3)
     common(s)
+    s = sub.add_parser("paced", help="the host's idle penalty: core.step back to back vs paced at the cycle")
+    s.add_argument("--cycles", type=int, default=3000)
+    common(s)
     s = sub.add_parser("record", help="record a lock-step closed loop's inputs to a pickle (for replay)")
     s.add_argument("--cycles", type=int, default=20_000)
     s.add_argument("--out", required=True)
@@ -943,7 +994,7 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-MODES = {"step": mode_step, "profile": mode_profile, "virtual": mode_virtual, "vcan": mode_vcan,
+MODES = {"step": mode_step, "paced": mode_paced, "profile": mode_profile, "virtual": mode_virtual, "vcan": mode_vcan,
          "sweep": mode_sweep, "pyspy": mode_pyspy, "record": mode_record, "replay": mode_replay, "_peer": mode_peer}
 
 
