@@ -12,7 +12,9 @@ The operator (verification.faultmatrix.RecoveringOperator, cycling) repeats appr
 after a fault it does what the cab display asks (neutral, enable, enable) and goes back home. Between cycles
 the driver re-homes the machine: at rest, the rods creep (0.1 mm per cycle) to the exact start state. That is
 motion with every valve closed, which the gateway's twin (gateway/plausibility.py) flags as it should, so the
-gateway is then power-cycled (a fresh GatewayCore, as after a service move; counted). On a cycle number that
+gateway is then power-cycled (a fresh GatewayCore, as after a service move; counted), which adopts the valve
+learners as they were at the end of the first approach (GatewayCore.adopt_learners: the learned valves and the
+learned check from the cycle's start, as in a gateway that has worked a while). On a cycle number that
 is a multiple of 16 (so every rolling counter of the sim has the same phase), the sensor noise is re-seeded
 with the cycle's seed and, 1.6 s later, the next cycle starts. So two fault-free cycles with the same seed
 start from the same sim and gateway state: their valve-frame streams (full bytes, counter and CRC included)
@@ -32,11 +34,11 @@ and per-cycle results are kept as sums and counts (only the first DIFFS_KEPT dif
 from __future__ import annotations
 
 import argparse
+import copy
 import gc
 import hashlib
 import os
 import random
-import resource
 import signal
 import sys
 import time
@@ -111,6 +113,8 @@ class Soak:
         self.warm_index = WARM_SAMPLES if planned > WARM_SAMPLES + 2 else min(1, planned - 1)
         self.stop = False
         # cycle bookkeeping
+        self.learned: tuple | None = None
+        """The learners at the end of the first (fault-free) approach; every power-cycled gateway adopts them."""
         self.phase = "first"          # first (initial approach), run, rest_creep, rest_align, rest_settle
         self.cycle_no = 0
         self.cycle_start_k = 0
@@ -131,6 +135,12 @@ class Soak:
         self.twin_max_ratio = 0.0
         """The largest residual / allowance of the twin in a fault-free cycle: the false-alarm margin."""
         self.twin_max_at: tuple[int, float] = (0, 0.0)
+        self.learned_max_ratio = 0.0
+        """The learned check's largest residual / allowance in a fault-free cycle (gateway.adaptation.learned_check)."""
+        self.learned_max_at: tuple[int, float] = (0, 0.0)
+        self.learned_armed_cycles = 0
+        """Gateway cycles of fault-free approach cycles with the learned check armed on every rod."""
+        self.run_cycles = 0
         self.twin_false_alarms = 0
         """Cycles of fault-free approach cycles with a NOT_RESPONDING fault active (each one a false alarm)."""
         self.network_false_alarms = 0
@@ -263,6 +273,13 @@ class Soak:
                     if ratio > self.twin_max_ratio:
                         self.twin_max_ratio, self.twin_max_at = ratio, (self.cycle_no, round(t - self.cycle_start_k
                                                                                              * CYCLE_S, 2))
+                    self.run_cycles += 1
+                    if all(self.core.learned_twins):
+                        self.learned_armed_cycles += 1
+                    learned = max(v.ratio for v in self.core.learned_verdicts)
+                    if learned > self.learned_max_ratio:
+                        self.learned_max_ratio, self.learned_max_at = learned, (
+                            self.cycle_no, round(t - self.cycle_start_k * CYCLE_S, 2))
                     if any(f.kind is FaultKind.NOT_RESPONDING for f in self.core.report.active_faults):
                         self.twin_false_alarms += 1
                 if self.phase == "run":
@@ -273,10 +290,12 @@ class Soak:
                 if ph == "rest":
                     if self.phase == "run":
                         self._end_cycle(k)
+                    elif self.core.learners and not self.core.report.active_faults:
+                        self.learned = copy.deepcopy(self.core.learners)
                     self.phase = "rest_creep"
                 elif t - self.cycle_start_k * CYCLE_S > STUCK_S:
                     self.stuck += 1
-                    self.core = self.rig.core = GatewayCore(config, self.machine)
+                    self.core = self.rig.core = self._boot(config)
                     node.operator_state = _enter(node.operator_state, "back", t)
                     self.cycle_start_k = k
             elif self.phase == "rest_creep":
@@ -289,7 +308,7 @@ class Soak:
                 node.rng = np.random.default_rng(self.cycle_seed)
                 # the re-homing moved the rods with every valve closed, which the twin rightly flags: the
                 # machine is power-cycled, as after a service move, and the next cycle starts from a fresh boot
-                self.core = self.rig.core = GatewayCore(config, self.machine)
+                self.core = self.rig.core = self._boot(config)
                 self.power_cycles += 1
                 self.settle_left = SETTLE_CYCLES
                 self.phase = "rest_settle"
@@ -314,6 +333,15 @@ class Soak:
         self.wall = time.monotonic() - self.wall0
         self.cpu = time.process_time() - self.cpu0
         self._sample(k, final=True)
+
+    def _boot(self, config: GatewayConfig) -> GatewayCore:
+        """A fresh gateway after a re-homing, with the learners of the first approach (the same every cycle, so
+        identical cycles stay identical): the coordinator plans with the learned valves and the learned check is
+        armed, as in a gateway that has worked the machine a while in this run."""
+        core = GatewayCore(config, self.machine)
+        if self.learned is not None:
+            core.adopt_learners(self.learned)
+        return core
 
     def _sample(self, k: int, final: bool = False) -> None:
         rss, snap_bytes = rss_bytes(), 0
@@ -386,6 +414,10 @@ def report(s: Soak, hours: float, command: str) -> str:
              f"| {s.twin_false_alarms} |",
              f"| twin margin: largest residual / allowance in fault-free approach cycles (alarm above 1) | "
              f"{s.twin_max_ratio:.2f} (approach cycle {s.twin_max_at[0]}, {s.twin_max_at[1]:g} s into it) |",
+             f"| learned check (against the learned valves, within the learners' spread): armed on every rod / "
+             f"margin, in fault-free approach cycles | {s.learned_armed_cycles / max(1, s.run_cycles):.1%} of their "
+             f"gateway cycles / {s.learned_max_ratio:.2f} (approach cycle {s.learned_max_at[0]}, "
+             f"{s.learned_max_at[1]:g} s into it) |",
              f"| second-talker / NAME / address false alarms: gateway cycles with SECOND_TALKER_*, NAME_* or "
              f"ADDRESS_LOST active, all cycles (nothing injected of those) | {s.network_false_alarms} |"]
     if s.use_tracemalloc:

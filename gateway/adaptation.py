@@ -19,19 +19,26 @@ alarmed on that rod, one side of the valve open and never inside the deadband's 
 memory, the pump not near its limit, the rod not in its stroke cushions. A sensor fault on a rod resets its
 sections to the starting model (what the fault may have taught is forgotten).
 
+Once a rod's learner has converged, the core also checks that rod against the valve as learned (learned_check):
+the twin's rule with tolerances from the learner's own spread, three to four times tighter than the machine
+file's. A sensor whose scale goes wrong, or a section that changes, then shows at speeds where the machine
+file's tolerances hide it. A restarted gateway (the learned file carries no spread) checks this way again once
+its learners have converged in the new run.
+
 No bus, no clock: one small mutable state per rod (like plausibility.RodTwin) and functions over floats.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
 from .bounds import Bound
 from .kinematics.cylinders import M3_S_TO_L_MIN
 from .kinematics.geometry import Cylinder
-from .valve import SPOOL_FULL, ValveCharacteristic
+from .plausibility import TwinConfig
+from .valve import SPOOL_FULL, ValveCharacteristic, velocity_for_flow_m_s
 
 
 ONE_SIDED = 0.01
@@ -64,6 +71,19 @@ class AdaptConfig:
     machine's pump may already limit them)."""
     cushion_m: float = 0.06
     """Rods within this of a stroke end are not learned from (end cushions slow them whatever the spool)."""
+    check: bool = True
+    """Check each rod against its learned valve too, once its learner has converged (learned_check)."""
+    check_sigmas: float = 3.0
+    """The learned check's tolerances: this many of the learner's standard deviations (gain, deadband)."""
+    check_gain_floor: float = 0.02
+    """The learned check's gain tolerance is never below this: what the learned model leaves out (the sections'
+    flow is not exactly linear beyond the deadband; the oil warms between two updates)."""
+    check_deadband_floor_permille: float = 3.0
+    """The learned check's deadband tolerance is never below this (‰ of the spool travel)."""
+    converged_gain_sd: float = 0.012
+    """A side has converged when its gain's standard deviation is at most this (the prior's is 4 %) ..."""
+    converged_deadband_sd_permille: float = 2.5
+    """... and its deadband's at most this (the prior's is 6 ‰); both sides of a rod must have."""
 
 
 BOUNDS: Mapping[str, Bound] = {
@@ -75,6 +95,12 @@ BOUNDS: Mapping[str, Bound] = {
     "uncertain_margin_permille": Bound(0.0, 50.0, "0..5 % of the spool travel beyond the deadband tolerance"),
     "pump_margin": Bound(0.5, 1.0, "half to all of the pump's flow"),
     "cushion_m": Bound(0.0, 0.2, "0..200 mm: a cylinder's end cushion"),
+    "check_sigmas": Bound(2.0, 6.0, "2..6 standard deviations: fewer alarms on the learner's own noise, more hide "
+                                    "a fault"),
+    "check_gain_floor": Bound(0.005, 0.08, "0.5..8 %: never wider than the twin's default tolerance"),
+    "check_deadband_floor_permille": Bound(0.5, 12.0, "0.5..12 ‰: never wider than the twin's default tolerance"),
+    "converged_gain_sd": Bound(0.001, 0.03, "0.1..3 %: under the prior's 4 %"),
+    "converged_deadband_sd_permille": Bound(0.1, 5.0, "0.1..5 ‰: under the prior's 6 ‰"),
 }
 """Hard bounds of the learner's settings (gateway.bounds); what it learns is bounded by the twin's tolerances."""
 
@@ -168,6 +194,45 @@ def valve(learner: RodLearner, min_flow_l_min: float) -> ValveCharacteristic:
                                retract_flow_at_full_l_min=ret.gain * f, retract_deadband_permille=ret.deadband_permille)
 
 
+@dataclass(frozen=True)
+class LearnedCheck:
+    """One rod's second plausibility check: the twin's rule (gateway.plausibility) against the learned valve."""
+
+    twin: TwinConfig
+    """The twin's settings with the tolerances from the learner's spread."""
+    open_speeds_m_s: tuple[float, float]
+    """The deadband tolerance's speed per side (extend, retract), as RodModel.deadband_speed_m_s gives the twin."""
+
+
+def learned_check(learner: RodLearner, cfg: AdaptConfig, twin: TwinConfig) -> LearnedCheck | None:
+    """The check against what the rod's learner holds, or None until both its sides have converged (spread within
+    cfg's converged_* limits, and neither estimate held at the bound of what may be learned, where the spread no
+    longer says how far the truth may lie)."""
+    if not cfg.check:
+        return None
+    spreads = []
+    for side in learner.sides:
+        gain_sd, deadband_sd = math.sqrt(max(side.p_gg, 0.0)), math.sqrt(max(side.p_dd, 0.0))
+        if gain_sd > cfg.converged_gain_sd or deadband_sd > cfg.converged_deadband_sd_permille:
+            return None
+        if (abs(side.gain - 1.0) >= twin.gain_tolerance - 1e-9
+                or abs(side.deadband_permille - learner.nominal_deadband_permille)
+                >= twin.deadband_tolerance_permille - 1e-9):
+            return None
+        spreads.append((gain_sd, deadband_sd))
+    k = cfg.check_sigmas
+    gain_tol = max(cfg.check_gain_floor, k * max(g for g, _ in spreads))
+    speeds = []
+    deadband_tol = 0.0
+    for sign, side, (_, deadband_sd) in zip((1.0, -1.0), learner.sides, spreads):
+        tol = max(cfg.check_deadband_floor_permille, k * deadband_sd)
+        deadband_tol = max(deadband_tol, tol)
+        q = side.gain * learner.nominal_full_l_min * tol / (SPOOL_FULL - side.deadband_permille)
+        speeds.append(abs(velocity_for_flow_m_s(learner.cylinder, sign * q)))
+    return LearnedCheck(replace(twin, gain_tolerance=gain_tol, deadband_tolerance_permille=deadband_tol),
+                        (speeds[0], speeds[1]))
+
+
 def _clamp(side: SideEstimate, nominal_deadband: float, gain_tol: float, deadband_tol: float) -> None:
     side.gain = min(max(side.gain, 1.0 - gain_tol), 1.0 + gain_tol)
     side.deadband_permille = min(max(side.deadband_permille, nominal_deadband - deadband_tol),
@@ -258,5 +323,5 @@ def _update(learner: RodLearner, cfg: AdaptConfig, gain_tol: float, deadband_tol
     return True
 
 
-__all__ = ["AdaptConfig", "BOUNDS", "ONE_SIDED", "RodLearner", "SideEstimate", "learned_sides", "learners", "reset",
-           "step", "valve"]
+__all__ = ["AdaptConfig", "BOUNDS", "LearnedCheck", "ONE_SIDED", "RodLearner", "SideEstimate", "learned_check",
+           "learned_sides", "learners", "reset", "step", "valve"]

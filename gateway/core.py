@@ -16,7 +16,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Iterable, Sequence
 
 from . import adaptation as ad
 from . import addressing, answers, safety
@@ -209,6 +209,14 @@ class GatewayCore:
         self.learners = (ad.learners(self.machine.cylinders, [m.valve for m in self.rod_models], valves,
                                      self.twin_cfg.gain_tolerance, tol, learned) if cfg.adaptation.enabled else ())
         """Each rod's online valve learner (gateway.adaptation); empty when [adaptation] enabled = false."""
+        self.learned_twins: list[pl.RodTwin | None] = [None] * n
+        """Each rod's second check against its learned valve (adaptation.learned_check); None until its learner has
+        converged, and again after a fault of the rod."""
+        self._learned_checks: list[ad.LearnedCheck | None] = [None] * n
+        self._learned_models = self.rod_models
+        """The valves the coordinator plans with, as the learned check's rod models."""
+        self.learned_verdicts: tuple[pl.RodVerdict, ...] = (pl.QUIET,) * n
+        self._learned_alarmed = [False] * n
         self._learned_pending = False
         """Learned since the coordinator last took the learners' valves: it takes them at rest, so that
         a line is planned with one model from its start to its stop (a model changing under the path hold's
@@ -450,12 +458,13 @@ class GatewayCore:
                 mode_toggle_pressed=js.pressed(b.mode_toggle),
                 second_talker=tk.present(self.talkers[safety.Source.JOYSTICK], now_s))
         sensors = []
-        for est, cyl, verdict, src in zip(self.estimators, self.machine.cylinders, self.twin_verdicts,
-                                          safety.CYLINDERS):
+        for est, cyl, verdict, learned, src in zip(self.estimators, self.machine.cylinders, self.twin_verdicts,
+                                                   self.learned_verdicts, safety.CYLINDERS):
             rod = est.rod_m
             in_stroke = (not est.initialised) or (-STROKE_TOLERANCE_M <= rod <= cyl.stroke_m + STROKE_TOLERANCE_M)
             sensors.append(safety.SensorInput(age_s=est.age_s(now_s), innovation_fault=est.innovation_fault,
-                                              in_stroke=in_stroke, responding=not verdict.alarm,
+                                              in_stroke=in_stroke,
+                                              responding=not (verdict.alarm or learned.alarm),
                                               agrees_with_twin=verdict.agrees,
                                               second_talker=tk.present(self.talkers[src], now_s)))
         self._last_inputs = safety.CycleInputs(
@@ -493,7 +502,36 @@ class GatewayCore:
                                     source in latched_sources, self._twin_windows, self.reading_age_s[i]))
         self.twin_verdicts = tuple(verdicts)
         if self.learners:
+            self._check_learned(now_s, dt_s, spools, readings, pump_l_min, latched_sources)
             self._adapt(now_s, dt_s, spools, readings, pump_l_min, latched_sources)
+
+    def _check_learned(self, now_s: float, dt_s: float, spools: tuple[int, ...], readings: tuple[float | None, ...],
+                       pump_l_min: float, latched: set[safety.Source]) -> None:
+        """The second check: each rod whose learner has converged against the valve the coordinator plans with,
+        within the learner's spread (an alarm is the twin's: NOT_RESPONDING). A fault of the rod ends it until
+        the rod's learner has converged again."""
+        if not any(self.learned_twins):
+            return
+        targets = pl.target_velocities(self._learned_models, spools, pump_l_min)
+        verdicts = list(self.learned_verdicts)
+        for i, (twin, check, source) in enumerate(zip(self.learned_twins, self._learned_checks, safety.CYLINDERS)):
+            if twin is None or check is None:
+                continue
+            if source in latched:
+                self.learned_twins[i] = self._learned_checks[i] = None
+                verdicts[i], self._learned_alarmed[i] = pl.QUIET, False
+                continue
+            s = spools[i]
+            open_speed = 0.0 if s == 0 else check.open_speeds_m_s[0 if s > 0 else 1]
+            v = pl.step(twin, check.twin, dt_s, targets[i], open_speed, readings[i], now_s, False,
+                        self._twin_windows, self.reading_age_s[i])
+            if v.alarm and not self._learned_alarmed[i]:
+                LOG.error("t=%.3f s the %s rod disagrees with its learned valve (ratio %.2f against the learner's "
+                          "spread; %.2f against the machine file's): NOT_RESPONDING", now_s, ACTUATORS[i].name,
+                          v.ratio, self.twin_verdicts[i].ratio)
+            self._learned_alarmed[i] = v.alarm
+            verdicts[i] = v
+        self.learned_verdicts = tuple(verdicts)
 
     def _adapt(self, now_s: float, dt_s: float, spools: tuple[int, ...], readings: tuple[float | None, ...],
                pump_l_min: float, latched: set[safety.Source]) -> None:
@@ -513,9 +551,9 @@ class GatewayCore:
                     learner.updates = 0
                     learned = True
                 continue
-            verdict = self.twin_verdicts[i]
+            alarm = self.twin_verdicts[i].alarm or self.learned_verdicts[i].alarm
             learned |= ad.step(learner, cfg, twin.lag_s, twin.gain_tolerance, twin.deadband_tolerance_permille,
-                               dt_s, float(spools[i]), readings[i], now_s, fit and not verdict.alarm,
+                               dt_s, float(spools[i]), readings[i], now_s, fit and not alarm,
                                self.reading_age_s[i])
         self._learned_pending |= learned
         if self._learned_pending and self.co_state.line is None:
@@ -523,11 +561,32 @@ class GatewayCore:
             self._apply_learned()
 
     def _apply_learned(self) -> None:
-        """The coordinator with the learners' valves (the twin keeps the machine file's)."""
+        """The coordinator with the learners' valves (the twin keeps the machine file's); the learned check with
+        them for each rod whose learner has converged."""
         self.learned_version += 1
         min_flow = self.rod_models[0].valve.min_flow_l_min
         self.coordinator = self.coordinator.with_valves(tuple(ad.valve(learner, min_flow)
                                                               for learner in self.learners))
+        self._learned_models = tuple(pl.RodModel(v, c) for v, c in zip(self.coordinator.valves,
+                                                                        self.machine.cylinders))
+        for i, learner in enumerate(self.learners):
+            check = ad.learned_check(learner, self.config.adaptation, self.twin_cfg)
+            self._learned_checks[i] = check
+            if check is None:
+                self.learned_twins[i] = None
+                self.learned_verdicts = tuple(pl.QUIET if k == i else v for k, v in enumerate(self.learned_verdicts))
+                self._learned_alarmed[i] = False
+            elif self.learned_twins[i] is None:
+                self.learned_twins[i] = pl.RodTwin()
+
+    def adopt_learners(self, learners: Sequence[ad.RodLearner]) -> None:
+        """Start from learners that converged earlier (what they estimate and how sure they are), and plan and
+        check with them at once: a gateway that has worked this machine for a while in this run (the fault
+        campaign's warm cases). The learned file carries no spread: `gateway run` starts unconverged."""
+        for mine, theirs in zip(self.learners, learners):
+            mine.sides = [dataclasses.replace(side) for side in theirs.sides]
+            mine.updates = theirs.updates
+        self._apply_learned()
 
     def _pose(self) -> co.Pose | None:
         """The filtered pose, or None until every sensor has been seen."""

@@ -98,14 +98,17 @@ class SessionResult:
     legs: list[dict[str, Any]] = field(default_factory=list)
     """Per straight leg of a job: time, deviation from its line, heading error, reach, stop distance."""
     trace: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    """The arrays behind the plots: the true CGD path, spools and extensions, the gateway's cap, state and flags."""
     learned: Any = field(repr=False, default=None)
     """What the coordinator had learned at the end (gateway.calibration.Calibration, valves only; None without the
     learner): `--warm` starts the measured run from it, as gateway run's learned file would."""
-    """The arrays behind the plots: the true CGD path, spools and extensions, the gateway's cap, state and flags."""
+    learners: tuple = field(repr=False, default=())
+    """The learners themselves at the end (gateway.adaptation.RodLearner: estimates and spreads), for
+    GatewayCore.adopt_learners (the fault campaign's warm cases)."""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly summary (no arrays)."""
-        return {k: v for k, v in self.__dict__.items() if k not in ("trace", "learned")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("trace", "learned", "learners")}
 
 
 def predicted_approach_s(machine: Machine, config: GatewayConfig) -> float:
@@ -187,6 +190,7 @@ def run_session(name: str, *, machine: Machine | None = None, clock: str = "sim"
         from gateway.learned import as_calibration
 
         result.learned = as_calibration(core, f"<learned in session {name}>")
+        result.learners = core.learners
     return result
 
 

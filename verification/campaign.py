@@ -15,6 +15,11 @@ steps) twice from the same seed:
                 the fault is dangerous when, undetected, it moves the true CGD more than 20 mm from where the
                 gateway believes it, or beyond a reach limit by more than 10 mm, or into an end stop
 
+With --warm every case starts from learners that converged in one approach session on the same machine
+(GatewayCore.adopt_learners): a fault that comes after the machine has worked a while, when the learned check
+(gateway.adaptation.learned_check) is armed. Without it every case is a cold start, where only the machine
+file's twin checks.
+
 Diagnostic coverage = dangerous faults detected / dangerous faults. Per class: time to detection (p50, p99, max)
 from the injection, and the gap at detection. Seeded: the same --seed and --cases give the same table.
 """
@@ -191,11 +196,21 @@ def _end_stop(machine: Machine, extension_m: tuple[float, ...]) -> bool:
     return any(e <= END_STOP_M or e >= c.stroke_m - END_STOP_M for e, c in zip(extension_m, machine.cylinders))
 
 
-def _run(case: Case, machine: Machine, blind: bool) -> tuple[float | None, tuple[str, ...], float | None, float,
-                                                            float, bool]:
+def warm_learners(machine: Machine) -> tuple:
+    """The learners at the end of one approach session on the simulated machine (converged on every section and
+    direction it moves), for the warm cases."""
+    from .bench import run_session
+
+    return run_session("approach-standard", machine=machine).learners
+
+
+def _run(case: Case, machine: Machine, blind: bool, warm: tuple = ()) -> tuple[float | None, tuple[str, ...],
+                                                                             float | None, float, float, bool]:
     """One run: (detection time, faults then, gap then, max gap, max reach excursion, end stop hit)."""
     config = GatewayConfig(speed_mode="diverter" if case.diverter else "standard")
     core = (BlindCore if blind else GatewayCore)(config, machine)
+    if warm:
+        core.adopt_learners(warm)
     node = build_node("approach-diverter" if case.diverter else "approach", machine=machine,
                       start_reach_m=case.start_reach_m, faults=[parse_fault(case.fault)] if case.fault else [],
                       seed=case.seed,
@@ -232,30 +247,33 @@ def _run(case: Case, machine: Machine, blind: bool) -> tuple[float | None, tuple
     return detect_s, faults, gap_detect, max_gap, excursion, end_stop
 
 
-def run_case(case: Case, machine: Machine | None = None) -> Outcome:
-    """The monitored and the blind run of one case."""
+def run_case(case: Case, machine: Machine | None = None, warm: tuple = ()) -> Outcome:
+    """The monitored and the blind run of one case (both from the warm learners, if given)."""
     machine = machine or load_machine()
-    detect_s, faults, gap_detect, _, exc, stop = _run(case, machine, blind=False)
-    _, _, _, blind_gap, blind_exc, blind_stop = _run(case, machine, blind=True)
+    detect_s, faults, gap_detect, _, exc, stop = _run(case, machine, blind=False, warm=warm)
+    _, _, _, blind_gap, blind_exc, blind_stop = _run(case, machine, blind=True, warm=warm)
     return Outcome(case, detect_s is not None, None if detect_s is None else round(detect_s - case.inject_at_s, 3),
                    faults, gap_detect, exc, stop, blind_gap, blind_exc, blind_stop)
 
 
 _MACHINE: Machine | None = None
+_WARM: tuple | None = None
 
 
-def _worker(args: tuple[int, int]) -> Outcome:
-    global _MACHINE
+def _worker(args: tuple[int, int, bool]) -> Outcome:
+    global _MACHINE, _WARM
     if _MACHINE is None:
         _MACHINE = load_machine()
         logging.getLogger("gateway").setLevel(logging.CRITICAL)     # every case is a fault: the outcome says it
-    index, seed = args
-    return run_case(draw(index, seed, _MACHINE), _MACHINE)
+    index, seed, warm = args
+    if warm and _WARM is None:
+        _WARM = warm_learners(_MACHINE)
+    return run_case(draw(index, seed, _MACHINE), _MACHINE, _WARM if warm else ())
 
 
-def run_campaign(cases: int, seed: int = 0, jobs: int = 1, progress=None) -> list[Outcome]:
+def run_campaign(cases: int, seed: int = 0, jobs: int = 1, progress=None, warm: bool = False) -> list[Outcome]:
     """Every case, in index order."""
-    work = [(i, seed) for i in range(cases)]
+    work = [(i, seed, warm) for i in range(cases)]
     if jobs <= 1:
         out = []
         for k, w in enumerate(work):
@@ -299,7 +317,7 @@ def summary_rows(outcomes: list[Outcome]) -> list[dict]:
     return rows
 
 
-def markdown(outcomes: list[Outcome], cases: int, seed: int, wall_s: float) -> str:
+def markdown(outcomes: list[Outcome], cases: int, seed: int, wall_s: float, warm: bool = False) -> str:
     rows = summary_rows(outcomes)
 
     def f(v: float, fmt: str) -> str:
@@ -316,7 +334,7 @@ def markdown(outcomes: list[Outcome], cases: int, seed: int, wall_s: float) -> s
     missed = [o for o in outcomes if o.dangerous and not o.detected and o.case.fault_class != "none"]
     control = [o for o in outcomes if o.case.fault_class == "none"]
     false = [o for o in control if o.detected]
-    out = [f"Generated by `python -m verification.campaign --cases {cases} --seed {seed}` "
+    out = [f"Generated by `python -m verification.campaign --cases {cases} --seed {seed}{' --warm' if warm else ''}` "
            f"({wall_s / 60:.0f} min wall).", "", *lines, "",
            f"Control cases (nothing injected, the same random poses, commands and modes): {len(control)}, "
            f"false alarms (any FAULT): {len(false)}" + (": " + ", ".join(f"{o.case.index} {o.faults}" for o in false[:10])
@@ -339,14 +357,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=max(1, (multiprocessing.cpu_count() or 1)))
     p.add_argument("--no-doc", action="store_true", help="print the table, do not rewrite docs/plausibility.md")
+    p.add_argument("--warm", action="store_true", help="every case from converged learners (the learned check armed)")
     args = p.parse_args(argv)
     t0 = time.monotonic()
     outcomes = run_campaign(args.cases, args.seed, args.jobs,
-                            progress=lambda k: print(f"  {k} cases, {time.monotonic() - t0:.0f} s", file=sys.stderr))
-    text = markdown(outcomes, args.cases, args.seed, time.monotonic() - t0)
+                            progress=lambda k: print(f"  {k} cases, {time.monotonic() - t0:.0f} s", file=sys.stderr),
+                            warm=args.warm)
+    text = markdown(outcomes, args.cases, args.seed, time.monotonic() - t0, warm=args.warm)
     print(text)
     if not args.no_doc:
-        DOC_PATH.write_text(replace_section(DOC_PATH.read_text(encoding="utf-8"), "campaign", text), encoding="utf-8")
+        section = "campaign-warm" if args.warm else "campaign"
+        DOC_PATH.write_text(replace_section(DOC_PATH.read_text(encoding="utf-8"), section, text), encoding="utf-8")
         print(f"wrote {DOC_PATH}", file=sys.stderr)
     return 0
 
@@ -355,4 +376,5 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["BlindCore", "Case", "Outcome", "draw", "markdown", "run_campaign", "run_case", "summary_rows", "asdict"]
+__all__ = ["BlindCore", "Case", "Outcome", "draw", "markdown", "run_campaign", "run_case", "summary_rows",
+           "warm_learners", "asdict"]
