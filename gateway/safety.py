@@ -674,7 +674,9 @@ def _threshold(f: Fault, limits: Limits, est: EstimatorConfig) -> str:
                 f"start-up and every {NAME_CHECK_PERIOD_S:g} s)")
     if k == FaultKind.NOT_RESPONDING:
         return ("the twin: measured − predicted rod displacement beyond its allowance (gain, deadband and lag "
-                "tolerance, plus a floor) over 0.25 s or 4 s, at any command including zero; see docs/plausibility.md")
+                "tolerance, plus a floor) over 0.25 s, 1 s or 4 s, at any command including zero; once the rod's "
+                "valve learner has converged, also against the learned valve within the learner's spread; see "
+                "docs/plausibility.md")
     return "first frame or cycle present (immediate)"
 
 

@@ -348,6 +348,18 @@ def markdown(outcomes: list[Outcome], cases: int, seed: int, wall_s: float, warm
                        f"{c.diverter} | {1e3 * o.blind_gap_m:.1f} | {1e3 * o.blind_reach_excursion_m:.1f} | "
                        f"{o.blind_end_stop} |")
         out.append("")
+    violations = [o for o in outcomes if o.violation and o.case.fault_class != "none"]
+    if violations:
+        out += ["Monitored runs in which the true CGD left 3.8–8.0 m by more than 10 mm or a rod hit an end stop "
+                "(first 20):", "", "| case | fault | start reach | stick x / y | diverter | detected after (s) | "
+                "faults | reach excursion (mm) | end stop |", "|---:|---|---:|---|---|---:|---|---:|---|"]
+        for o in violations[:20]:
+            c = o.case
+            ttd = "–" if o.ttd_s is None else f"{o.ttd_s:.2f}"
+            out.append(f"| {c.index} | `{c.fault}` | {c.start_reach_m:.2f} | {c.stick_x:g} / {c.stick_y:g} | "
+                       f"{c.diverter} | {ttd} | {', '.join(o.faults) or '–'} | "
+                       f"{1e3 * o.monitored_reach_excursion_m:.1f} | {o.monitored_end_stop} |")
+        out.append("")
     return "\n".join(out)
 
 
