@@ -582,7 +582,10 @@ class GatewayCore:
     def adopt_learners(self, learners: Sequence[ad.RodLearner]) -> None:
         """Start from learners that converged earlier (what they estimate and how sure they are), and plan and
         check with them at once: a gateway that has worked this machine for a while in this run (the fault
-        campaign's warm cases). The learned file carries no spread: `gateway run` starts unconverged."""
+        campaign's warm cases). The learned file carries no spread: `gateway run` starts unconverged. Nothing
+        with [adaptation] enabled = false."""
+        if not self.learners:
+            return
         for mine, theirs in zip(self.learners, learners):
             mine.sides = [dataclasses.replace(side) for side in theirs.sides]
             mine.updates = theirs.updates

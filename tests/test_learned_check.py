@@ -125,6 +125,15 @@ def test_a_warm_gateway_arms_the_check_on_every_rod(machine, warm):
     assert warm[0].sides[0] is not core.learners[0].sides[0]          # copied: the source learns on alone
 
 
+def test_a_gateway_without_the_learner_adopts_nothing(machine, warm):
+    """[adaptation] enabled = false: adopting learners leaves the coordinator on its starting valves, no check."""
+    core = GatewayCore(GatewayConfig(adaptation=replace(GatewayConfig().adaptation, enabled=False)), machine)
+    before = core.coordinator.valves
+    core.adopt_learners(warm)
+    assert core.coordinator.valves == before and core.learned_twins == [None, None, None]
+    assert core.learned_version == 0
+
+
 def test_a_sensor_reading_20_percent_short_is_caught_by_the_learned_check_only(machine, warm):
     """The arm's reading scaled by 0.8 from 1.08 s (campaign case 625, dangerous: 42 mm of gap if nothing stops
     it). The machine file's twin lets it pass (its ±8 % and ±12 ‰ hide it at that speed); the learned check
