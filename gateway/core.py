@@ -565,10 +565,9 @@ class GatewayCore:
         them for each rod whose learner has converged."""
         self.learned_version += 1
         min_flow = self.rod_models[0].valve.min_flow_l_min
-        self.coordinator = self.coordinator.with_valves(tuple(ad.valve(learner, min_flow)
-                                                              for learner in self.learners))
-        self._learned_models = tuple(pl.RodModel(v, c) for v, c in zip(self.coordinator.valves,
-                                                                        self.machine.cylinders))
+        valves = tuple(ad.valve(learner, min_flow) for learner in self.learners)
+        self.coordinator = self.coordinator.with_valves(valves)
+        self._learned_models = tuple(pl.RodModel(v, c) for v, c in zip(valves, self.machine.cylinders))
         for i, learner in enumerate(self.learners):
             check = ad.learned_check(learner, self.config.adaptation, self.twin_cfg)
             self._learned_checks[i] = check

@@ -147,7 +147,7 @@ def test_run_log_holds_every_frame_sent_including_the_stop(capsys, tmp_path, cha
 
 # ---- gateway bench -----------------------------------------------------------------------------------------
 
-SUMMARY_KEYS = {f.name for f in dataclasses.fields(SessionResult)} - {"trace", "learned"}
+SUMMARY_KEYS = {f.name for f in dataclasses.fields(SessionResult)} - {"trace", "learned", "learners"}
 
 
 def test_bench_json_summary_and_log(capsys, tmp_path):
