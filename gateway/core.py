@@ -575,8 +575,8 @@ class GatewayCore:
                 self.learned_twins[i] = None
                 self.learned_verdicts = tuple(pl.QUIET if k == i else v for k, v in enumerate(self.learned_verdicts))
                 self._learned_alarmed[i] = False
-            elif self.learned_twins[i] is None:
-                self.learned_twins[i] = pl.RodTwin()
+            elif self.learned_twins[i] is None:      # from the twin's rod velocity: manual mode arms it mid-motion
+                self.learned_twins[i] = pl.RodTwin(v_model_m_s=self.twins[i].v_model_m_s)
 
     def adopt_learners(self, learners: Sequence[ad.RodLearner]) -> None:
         """Start from learners that converged earlier (what they estimate and how sure they are), and plan and

@@ -179,3 +179,25 @@ def test_a_fault_of_the_rod_ends_its_check_until_its_learner_has_converged_again
     lines = [r.getMessage() for r in caplog.records if "learned valve" in r.getMessage()]
     assert len(lines) == 1 and "the arm rod disagrees with its learned valve (ratio 1." in lines[0]
     assert "against the machine file's): NOT_RESPONDING" in lines[0]
+
+
+def test_manual_mode_arms_the_check_mid_motion_without_a_false_alarm(machine, monkeypatch):
+    """Manual mode holds no line, so the coordinator takes learned valves, and the check is armed, while the rods
+    move (the manual square job: the boom at 0.23 m/s). The new check starts from the twin's rod velocity, not
+    from rest: no fault in the whole job (from rest, the boom's armed check alarmed 60 ms later)."""
+    from verification.bench import run_session
+
+    armed: list[tuple[float, float]] = []
+    apply = GatewayCore._apply_learned
+
+    def spy(self):
+        before = [t is not None for t in self.learned_twins]
+        apply(self)
+        for i, t in enumerate(self.learned_twins):
+            if t is not None and not before[i]:
+                armed.append((i, self.estimators[i].velocity_m_s))
+
+    monkeypatch.setattr(GatewayCore, "_apply_learned", spy)
+    result = run_session("manual-square", machine=machine)
+    assert result.faults == [] and result.final_state == "READY"
+    assert any(abs(v) > 0.1 for _, v in armed), armed
