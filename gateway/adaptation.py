@@ -233,6 +233,20 @@ def learned_check(learner: RodLearner, cfg: AdaptConfig, twin: TwinConfig) -> Le
                         (speeds[0], speeds[1]))
 
 
+def learned_model_holds(learner: RodLearner, cfg: AdaptConfig, deadband_tol: float, spool_permille: float,
+                        reading_m: float | None, pump_limited: bool) -> bool:
+    """Whether this cycle lies where the learner learns (outside the deadband's uncertain zone and the stroke
+    cushions, the pump not near its limit): only there is the learned check held to the learner's spread; elsewhere
+    it allows what the machine file's twin allows (a real valve's flow near its deadband edge, an end cushion and
+    the pump's flow sharing are not in the learned model)."""
+    if pump_limited:
+        return False
+    s = spool_permille
+    if s != 0.0 and abs(s) <= learner.nominal_deadband_permille + deadband_tol + cfg.uncertain_margin_permille:
+        return False
+    return reading_m is None or cfg.cushion_m <= reading_m <= learner.cylinder.stroke_m - cfg.cushion_m
+
+
 def _clamp(side: SideEstimate, nominal_deadband: float, gain_tol: float, deadband_tol: float) -> None:
     side.gain = min(max(side.gain, 1.0 - gain_tol), 1.0 + gain_tol)
     side.deadband_permille = min(max(side.deadband_permille, nominal_deadband - deadband_tol),
@@ -324,4 +338,4 @@ def _update(learner: RodLearner, cfg: AdaptConfig, gain_tol: float, deadband_tol
 
 
 __all__ = ["AdaptConfig", "BOUNDS", "LearnedCheck", "ONE_SIDED", "RodLearner", "SideEstimate", "learned_check",
-           "learned_sides", "learners", "reset", "step", "valve"]
+           "learned_model_holds", "learned_sides", "learners", "reset", "step", "valve"]

@@ -508,11 +508,15 @@ class GatewayCore:
     def _check_learned(self, now_s: float, dt_s: float, spools: tuple[int, ...], readings: tuple[float | None, ...],
                        pump_l_min: float, latched: set[safety.Source]) -> None:
         """The second check: each rod whose learner has converged against the valve the coordinator plans with,
-        within the learner's spread (an alarm is the twin's: NOT_RESPONDING). A fault of the rod ends it until
-        the rod's learner has converged again."""
+        within the learner's spread where the learner learns, the twin's tolerances elsewhere (an alarm is the
+        twin's: NOT_RESPONDING). A fault of the rod ends it until the rod's learner has converged again."""
         if not any(self.learned_twins):
             return
-        targets = pl.target_velocities(self._learned_models, spools, pump_l_min)
+        models = self._learned_models
+        targets = pl.target_velocities(models, spools, pump_l_min)
+        cfg = self.config.adaptation
+        demand = sum(abs(m.valve.flow_l_min(float(s))) for m, s in zip(models, spools))
+        pump_limited = demand > cfg.pump_margin * pump_l_min
         verdicts = list(self.learned_verdicts)
         for i, (twin, check, source) in enumerate(zip(self.learned_twins, self._learned_checks, safety.CYLINDERS)):
             if twin is None or check is None:
@@ -522,8 +526,13 @@ class GatewayCore:
                 verdicts[i], self._learned_alarmed[i] = pl.QUIET, False
                 continue
             s = spools[i]
-            open_speed = 0.0 if s == 0 else check.open_speeds_m_s[0 if s > 0 else 1]
-            v = pl.step(twin, check.twin, dt_s, targets[i], open_speed, readings[i], now_s, False,
+            side = 0 if s > 0 else 1
+            if ad.learned_model_holds(self.learners[i], cfg, self.twin_cfg.deadband_tolerance_permille, s,
+                                      twin.reading_m, pump_limited):
+                tcfg, open_speed = check.twin, 0.0 if s == 0 else check.open_speeds_m_s[side]
+            else:
+                tcfg, open_speed = self.twin_cfg, 0.0 if s == 0 else self._open_speeds[i][side]
+            v = pl.step(twin, tcfg, dt_s, targets[i], open_speed, readings[i], now_s, False,
                         self._twin_windows, self.reading_age_s[i])
             if v.alarm and not self._learned_alarmed[i]:
                 LOG.error("t=%.3f s the %s rod disagrees with its learned valve (ratio %.2f against the learner's "

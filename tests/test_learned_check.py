@@ -94,6 +94,25 @@ def test_the_check_can_be_switched_off(machine):
     assert ad.learned_check(learner, replace(CFG, check=False), TWIN) is None
 
 
+@pytest.mark.parametrize("spool, reading, pump_limited, holds", [
+    (400.0, 0.7, False, True),            # open beyond the uncertain zone, mid-stroke, pump free
+    (0.0, 0.7, False, True),              # closed: the floor alone, as the twin's
+    (97.1, 0.7, False, True),             # just beyond 80 + 12 + 5 per mille
+    (-97.0, 0.7, False, False),           # at the uncertain zone's edge, either side
+    (400.0, 0.0599, False, False),        # in the retracted end's 60 mm cushion
+    (400.0, 1.4 - 0.0599, False, False),  # in the extended end's
+    (400.0, 0.06, False, True),           # at the cushion's edge
+    (400.0, None, False, True),           # no reading yet
+    (400.0, 0.7, True, False),            # the pump near its limit
+])
+def test_the_learned_model_is_trusted_only_where_the_learner_learns(machine, spool, reading, pump_limited, holds):
+    """Near the deadband's edge, in the end cushions and at the pump's limit the learner does not learn, so there
+    the learned check allows what the machine file's twin allows (the arm: 1.4 m stroke, 80 per mille deadband)."""
+    learner = _learner(machine, 1)
+    assert ad.learned_model_holds(learner, CFG, TWIN.deadband_tolerance_permille, spool, reading,
+                                  pump_limited) is holds
+
+
 def _case(machine, warm, index: int, *, check: bool = True):
     """Campaign case `index` (seed 0) on a warm gateway: (first FAULT time after the injection, its faults, core)."""
     case = draw(index, 0, machine)
