@@ -53,11 +53,12 @@ tests/test_motion.py tests/test_kinematics_behaviour.py" ;;
         TESTS="tests/test_adaptation.py" ;;
     core)
         MUTATE="gateway/core.py"
-        # the Rig tests that reach the network, names, talkers and journal parts of core.py; not test_properties.py
-        # (each run would take minutes) nor the real-time test_gateway_harness.py
+        # the Rig tests that reach the network, names, talkers and journal parts of core.py, and the learner's tests
+        # (the core's _adapt and _apply_learned); not test_properties.py (each run would take minutes) nor the
+        # real-time test_gateway_harness.py
         TESTS="tests/test_core_behaviour.py tests/test_gateway_inputs.py tests/test_gateway_faults.py
 tests/test_controlled_stop.py tests/test_network.py tests/test_input_names.py tests/test_gateway_talkers.py
-tests/test_joystick_interop.py tests/test_state_log.py" ;;
+tests/test_joystick_interop.py tests/test_state_log.py tests/test_adaptation.py" ;;
 esac
 WORK="${MUTATION_DIR:-/tmp/lp19-mutation-$TARGET}"
 PY="${PYTHON:-$REPO/.venv/bin/python}"

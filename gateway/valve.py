@@ -9,6 +9,7 @@ annulus area when retracting (eq. 7).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import copysign
 from typing import Iterable
 
 from .kinematics.cylinders import M3_S_TO_L_MIN
@@ -48,8 +49,7 @@ class ValveCharacteristic:
         travel = abs(s) - deadband
         if travel <= 0.0:
             return 0.0
-        q = full * travel / (SPOOL_FULL - deadband)
-        return q if s > 0 else -q
+        return copysign(full * travel / (SPOOL_FULL - deadband), s)      # travel > 0: s is not 0
 
     def spool_permille(self, flow_l_min: float) -> float:
         """Spool command for a wanted flow, with deadband compensation; flows below min_flow give 0 (closed)."""

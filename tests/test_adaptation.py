@@ -302,13 +302,13 @@ def test_a_rod_near_either_stroke_end_teaches_nothing(machine):
 
 
 def test_a_window_with_both_sides_open_teaches_nothing(machine):
-    """A rod reversing every 40 ms (each 0.1 s window sees both sides open) gives no observation."""
+    """A rod reversing every 40 ms (each 0.1 s window sees both sides open) gives no observation in 2 s of it,
+    where the same learner, moving one way first, learned from every window after the 4 lag times' settling."""
     true, cyl = _true_valve(machine), machine.cylinders[1]
     learner = _learner(machine)
-    n = _drive(learner, true, cyl, [(300.0, 0.5)] + [(400.0, 0.04), (-400.0, 0.04)] * 25)
-    before = learner.updates
-    n2 = _drive(learner, true, cyl, [(400.0, 0.04), (-400.0, 0.04)] * 25)
-    assert n == before and n2 == 0 and learner.updates == before
+    assert _drive(learner, true, cyl, [(300.0, 0.51)]) == 2
+    assert _drive(learner, true, cyl, [(400.0, 0.04), (-400.0, 0.04)] * 25, t0=0.51) == 0
+    assert learner.updates == 2
 
 
 def test_the_learner_follows_a_valve_that_changes(machine):
@@ -400,6 +400,19 @@ def GatewayCore_off(machine):
     return GatewayCore(GatewayConfig(adaptation=ad.AdaptConfig(enabled=False)), machine)
 
 
+def _learned_then_unwritable(machine, tmp_path):
+    """A gateway that learned from 2 s of motion and came to rest, and a learned file it cannot write."""
+    from gateway import learned
+
+    rig = _active(machine)
+    bad = tmp_path / "no" / "dir" / "learned.toml"
+    saver = learned.Saver(str(bad), clock=lambda: rig.t + 100.0)
+    saver.tick(rig.core)
+    rig.run(2.0, JoystickCommand(0.0, 0.6, {ENABLE: 1}))
+    rig.run(0.3, ENABLED)
+    return rig, bad, saver
+
+
 def test_the_learned_files_journal_lines_name_the_file(machine, tmp_path, caplog):
     """At start: "none yet" or "starts from the valves learned before", naming the file; a bad file: the error and
     "not used"; a write that fails: the file, the OS error, and no more attempts."""
@@ -420,12 +433,7 @@ def test_the_learned_files_journal_lines_name_the_file(machine, tmp_path, caplog
     assert learned.load(str(path)) is None
     msgs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
     assert len(msgs) == 1 and str(path) in msgs[0] and "not used" in msgs[0] and "gain" in msgs[0]
-    rig = _active(machine)
-    bad = tmp_path / "no" / "dir" / "learned.toml"
-    saver = learned.Saver(str(bad), clock=lambda: rig.t + 100.0)
-    saver.tick(rig.core)
-    rig.run(2.0, JoystickCommand(0.0, 0.6, {ENABLE: 1}))
-    rig.run(0.3, ENABLED)
+    rig, bad, saver = _learned_then_unwritable(machine, tmp_path)
     caplog.clear()
     assert not saver.flush(rig.core)
     msgs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
@@ -466,3 +474,199 @@ def test_rest_a_repeated_cycle_time_and_a_reset_leave_the_learner_clean(machine)
     assert learner.lagged == learner.integral == learner.after == [0.0] * 4
     assert (learner.clean, learner.clean_since_s, learner.reading_m) == (False, None, None)
     assert [(s.gain, s.deadband_permille) for s in learner.sides] == list(learner.start)
+
+
+# --- the second mutation run: the learner's edges, its update and its journal lines, pinned with numbers -------
+
+def _run(learner: ad.RodLearner, cfg: ad.AdaptConfig, lag_s: float, cycles: list[tuple[float, float, float | None]],
+         gain_tol: float = TWIN.gain_tolerance, deadband_tol: float = TWIN.deadband_tolerance_permille) -> list[int]:
+    """Step the learner through (dt, spool, reading) cycles, the clock their running sum from 0 (exact in binary
+    when the dts are); the indices (1-based) of the cycles whose reading it learned from."""
+    t, out = 0.0, []
+    for k, (dt, spool, reading) in enumerate(cycles, start=1):
+        t += dt
+        if ad.step(learner, cfg, lag_s, gain_tol, deadband_tol, dt, spool, reading, t, True):
+            out.append(k)
+    return out
+
+
+def _rod_readings(machine, spool: float, cycles: int, dt: float = DT, lag_s: float = 0.060, start_m: float = 0.7,
+                  gain: float = 1.05, deadband: float = 90.0) -> list[float]:
+    """The readings of the arm rod driven by a section of this gain and deadband from rest, one a cycle."""
+    true, cyl = _true_valve(machine, gain, deadband), machine.cylinders[1]
+    target = velocity_for_flow_m_s(cyl, true.flow_l_min(spool))
+    decay = math.exp(-dt / lag_s)
+    x, v, out = start_m, 0.0, []
+    for _ in range(cycles):
+        x += target * dt + (v - target) * lag_s * (1.0 - decay)
+        v = target + (v - target) * decay
+        out.append(x)
+    return out
+
+
+@pytest.mark.parametrize("end", ["near", "far"])
+def test_a_reading_exactly_at_the_cushions_edge_is_outside_it(machine, end):
+    """A rod that comes to its last reading exactly cushion_m from a stroke end: that reading's window is learned
+    from (the cushion is the zone strictly nearer the end); the same motion ending 1 µm nearer is not. cushion_m is
+    62.5 mm here, a distance that is exact in binary from either end (1400 mm stroke)."""
+    cyl = machine.cylinders[1]
+    cfg = ad.AdaptConfig(cushion_m=0.0625)
+    edge = cfg.cushion_m if end == "near" else cyl.stroke_m - cfg.cushion_m
+    assert (edge if end == "near" else cyl.stroke_m - edge) == cfg.cushion_m
+    spool = -300.0 if end == "near" else 300.0                  # moving toward that end
+    path = _rod_readings(machine, spool, 51)
+    for last, learns in ((edge, True), (edge + (1e-6 if end == "far" else -1e-6), False)):
+        readings = [x - path[-1] + last for x in path[:-1]] + [last]
+        assert all(cfg.cushion_m < x < cyl.stroke_m - cfg.cushion_m for x in readings[:-1])
+        learned = _run(_learner(machine), cfg, 0.060, [(DT, spool, x) for x in readings])
+        assert learned == ([41, 51] if learns else [41]), (last, learned)
+
+
+def test_learning_starts_with_the_first_window_four_lag_times_after_the_uncertain_zone(machine):
+    """On a clock exact in binary (1/64 s cycles, a 62.5 ms lag, 0.125 s windows of 8 cycles, a reading every
+    cycle): the spool inside the uncertain zone (50 ‰) until 9/64 s, then 400 ‰ from cycle 10. The first window
+    learned from is the first whose every cycle comes 4 lag times (16 cycles) or more after that: the one from
+    cycle 25 to cycle 33, then every 8 cycles; windows are exactly 8 cycles long."""
+    cfg = ad.AdaptConfig(window_s=0.125)
+    dt, lag = 1.0 / 64.0, 0.0625
+    readings = _rod_readings(machine, 400.0, 60, dt=dt, lag_s=lag)
+    cycles = [(dt, 50.0 if k < 10 else 400.0, x) for k, x in enumerate(readings, start=1)]
+    learner = _learner(machine)
+    assert _run(learner, cfg, lag, cycles) == [33, 41, 49, 57]
+    assert learner.window_start_s == 57 * dt
+
+
+def test_a_stalled_clock_learns_exactly_what_a_steady_one_does(machine):
+    """Every cycle followed by a second one at the same time (dt 0: a stalled clock), the reading arriving in the
+    second: every window now closes in a dt-0 cycle, on either side of the valve, and the learner ends bit for bit
+    where it ends when each reading comes in its own 10 ms cycle."""
+    true, cyl = _true_valve(machine), machine.cylinders[1]
+    steady, stalled = _learner(machine), _learner(machine)
+    cfg = ad.AdaptConfig()
+    x, v, t = 0.3, 0.0, 0.0
+    decay = math.exp(-DT / 0.060)
+    n_steady = n_stalled = 0
+    for spool, seconds in LEVELS:
+        for _ in range(round(seconds / DT)):
+            target = velocity_for_flow_m_s(cyl, true.flow_l_min(spool))
+            x += target * DT + (v - target) * 0.060 * (1.0 - decay)
+            v = target + (v - target) * decay
+            t += DT
+            n_steady += ad.step(steady, cfg, 0.060, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille, DT,
+                                spool, x, t, True)
+            assert not ad.step(stalled, cfg, 0.060, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille, DT,
+                               spool, None, t, True)
+            n_stalled += ad.step(stalled, cfg, 0.060, TWIN.gain_tolerance, TWIN.deadband_tolerance_permille, 0.0,
+                                 spool, x, t, True)
+    assert n_steady == n_stalled >= 30
+    assert _sides_of(stalled) == _sides_of(steady)
+    assert all(abs(s.gain - 1.05) < 0.003 for s in stalled.sides)
+
+
+def _ekf_reference(g: float, d: float, p: list[list[float]], u1: float, u0: float, moved: float, area: float,
+                   sign: float, full: float, cfg: ad.AdaptConfig) -> tuple[float, float, list[list[float]]]:
+    """One extended Kalman update of (gain, deadband) from first principles: the window's displacement of a rod
+    whose flow is gain x full x (1000 |s| - d) / (1000 - d) L/min through the lag (u1, u0: the lagged |s|/1000 and
+    "open" integrated over the window, s), its Jacobian by central differences, the walk added over the open time."""
+    def displacement(g_: float, d_: float) -> float:
+        return sign * g_ * full * (1000.0 * u1 - d_ * u0) / (1000.0 - d_) / 60000.0 / area     # 1 m³/s = 60000 L/min
+    h = [(displacement(g + 1e-4, d) - displacement(g - 1e-4, d)) / 2e-4,
+         (displacement(g, d + 1e-3) - displacement(g, d - 1e-3)) / 2e-3]
+    p = [[p[0][0] + cfg.gain_walk_per_s ** 2 * u0, p[0][1]],
+         [p[1][0], p[1][1] + cfg.deadband_walk_permille_per_s ** 2 * u0]]
+    ph = [p[0][0] * h[0] + p[0][1] * h[1], p[1][0] * h[0] + p[1][1] * h[1]]
+    s = h[0] * ph[0] + h[1] * ph[1] + cfg.reading_noise_m ** 2
+    k = [ph[0] / s, ph[1] / s]
+    y = moved - displacement(g, d)
+    p_new = [[p[i][j] - k[i] * ph[j] for j in range(2)] for i in range(2)]
+    return g + k[0] * y, d + k[1] * y, p_new
+
+
+@pytest.mark.parametrize("spool", [400.0, -400.0])
+def test_each_window_is_one_extended_kalman_update_of_the_stated_model(machine, spool):
+    """A section started at gain 1.05 and deadband 85 ‰ (a calibration's), a twin with 6 % and 10 ‰ tolerances
+    (so the prior spread is 3 % and 5 ‰), the rod driven at ±400 ‰ by a section at 1.00 / 80 ‰: the first two
+    windows learned from move the learned gain and deadband exactly (1e-9 of the step) as an extended Kalman filter
+    of the model in the module's docstring does, with the configured reading noise and the random walks of gain and
+    deadband accrued over the side's open time."""
+    nominal = machine_valves(machine)[1]
+    cyl = machine.cylinders[1]
+    start = ValveCharacteristic(nominal.flow_at_full_l_min * 1.05, 85.0)
+    gain_tol, deadband_tol, lag, cfg = 0.06, 10.0, 0.060, ad.AdaptConfig()
+    (learner,) = ad.learners([cyl], [nominal], [start], gain_tol, deadband_tol)
+    readings = _rod_readings(machine, spool, 51, gain=1.0, deadband=80.0)
+    t_of = [0.0]                                      # the learner's clock: the running sum of 10 ms steps
+    for _ in range(51):
+        t_of.append(t_of[-1] + DT)
+    assert _run(learner, cfg, lag, [(DT, spool, x) for x in readings], gain_tol, deadband_tol) == [41, 51]
+    side = learner.sides[0 if spool > 0 else 1]
+    area, sign = (cyl.piston_area_m2, 1.0) if spool > 0 else (cyl.annulus_area_m2, -1.0)
+    g, d, p = 1.05, 85.0, [[0.03 ** 2, 0.0], [0.0, 5.0 ** 2]]
+    for a, b in ((31, 41), (41, 51)):
+        ta, tb = t_of[a], t_of[b]                     # the lagged features rise as 1 - e^(-t/lag) from t = 0
+        u0 = (tb - ta) - lag * (math.exp(-ta / lag) - math.exp(-tb / lag))
+        g_new, d_new, p = _ekf_reference(g, d, p, abs(spool) / 1000.0 * u0, u0, readings[b - 1] - readings[a - 1],
+                                         area, sign, nominal.flow_at_full_l_min, cfg)
+        if (a, b) == (31, 41):
+            first = (g_new, d_new)
+        g, d = g_new, d_new
+    assert abs(first[0] - 1.05) > 1e-3 and abs(first[1] - 85.0) > 0.1          # the steps are not small
+    assert side.gain - 1.05 == pytest.approx(g - 1.05, rel=1e-9)
+    assert side.deadband_permille - 85.0 == pytest.approx(d - 85.0, rel=1e-9)
+    other = learner.sides[1 if spool > 0 else 0]
+    assert (other.gain, other.deadband_permille) == (1.05, 85.0)                # the closed side learns nothing
+
+
+def test_the_learned_valve_keeps_the_sections_minimum_flow(machine):
+    """What the coordinator plans with keeps the section's own minimum flow (here 2 L/min): below it the spool stays
+    closed, at it the spool opens past the learned deadband."""
+    learner = _learner(machine)
+    valve = ad.valve(learner, 2.0)
+    assert valve.spool_permille(1.9) == 0.0 and valve.spool_permille(-1.9) == 0.0
+    assert valve.spool_permille(2.0) == pytest.approx(80.0 + 920.0 * 2.0 / 250.0)
+
+
+def test_learned_valves_handed_on_keep_their_name(machine, caplog):
+    """The bench hands a session's learned valves to the next as a calibration named for where they came from: when
+    the next core refuses them (its twin's gain tolerance, 2 %, is tighter than what was learned), the error line
+    begins with that name."""
+    from gateway import learned
+    from gateway.core import GatewayCore
+
+    rig = _active(machine)
+    rig.run(3.0, JoystickCommand(0.0, 0.6, {ENABLE: 1}))
+    rig.run(0.5, ENABLED)
+    cal = learned.as_calibration(rig.core, "<learned in session one>")
+    caplog.clear()
+    GatewayCore(GatewayConfig(twin=TwinConfig(gain_tolerance=0.02)), machine, learned=cal)
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and errors[0].startswith("<learned in session one>: valves."), errors
+    assert errors[0].endswith(": not used, the coordinator learns from its starting valves again")
+
+
+def test_the_learned_files_journal_lines_read_in_full(machine, tmp_path, caplog):
+    """The learned file's journal lines, word for word: none yet, learned before, a bad file not used, a write
+    that fails."""
+    import logging
+
+    from gateway import learned
+
+    caplog.set_level(logging.INFO, logger="gateway")
+    path = tmp_path / "learned.toml"
+    learned.load(str(path))
+    assert caplog.records[-1].getMessage() == (f"learned file {path}: none yet, the coordinator learns from its "
+                                               "starting valves")
+    path.write_text("format = 1\n[valves.boom.extend]\ngain = 1.02\n")
+    learned.load(str(path))
+    assert caplog.records[-1].getMessage() == (f"learned file {path}: the coordinator starts from the valves "
+                                               "learned before")
+    path.write_text("format = 1\n[valves.boom.extend]\ngain = 9.0\n")
+    learned.load(str(path))
+    line = caplog.records[-1].getMessage()
+    assert line.startswith(f"{path}: valves.boom.extend.gain: 9 is outside ")
+    assert line.endswith(": not used, the coordinator learns from its starting valves again")
+    rig, bad, saver = _learned_then_unwritable(machine, tmp_path)
+    caplog.clear()
+    assert not saver.flush(rig.core)
+    assert [r.getMessage() for r in caplog.records if r.levelname == "ERROR"] == [
+        f"learned file {bad}: cannot write ({saver.failed}); no more attempts until restart"]

@@ -265,6 +265,29 @@ def test_the_stand_buttons_drive_the_stand_in_manual_mode(machine):
     assert b.last_status()["ActiveMode"] == 1
 
 
+@pytest.mark.parametrize("speed_mode, pump_l_min", [("standard", 300.0), ("diverter", None)])
+def test_manual_mode_shares_the_pump_of_its_speed_mode(machine, speed_mode, pump_l_min):
+    """Manual mode, all three levers full for 0.3 s: in the standard speed mode the pump's 300 L/min is shared (the
+    sent spools' flows add up to it, PUMP_FLOW in the status flags); with the diverter (520 L/min) the same levers
+    ask for less than the pump gives: no share, larger spools."""
+    from gateway.kinematics import modes
+    from gateway.valve import machine_valves
+
+    b = Bench(machine, parse_config({"speed_mode": speed_mode}, "g.toml"))
+    b.to_ready()
+    b.run(0.04, buttons={MODE: 1})
+    b.run(0.04, buttons={})
+    b.run(0.04, buttons={ENABLE: 1})
+    spools = [f.spool_permille for f in b.valves(b.run(0.3, buttons={ENABLE: 1, STAND_EXTEND: 1}, x=-1.0, y=1.0))]
+    flows = [abs(v.flow_l_min(float(s))) for v, s in zip(machine_valves(machine), spools)]
+    assert b.state is State.ACTIVE and not b.faults
+    if pump_l_min is not None:
+        assert sum(flows) == pytest.approx(pump_l_min, rel=0.01)
+        assert b.core.report.flags & int(modes.Mode.PUMP_FLOW)
+    else:
+        assert 310.0 < sum(flows) < 520.0 and not b.core.report.flags & int(modes.Mode.PUMP_FLOW)
+
+
 def test_the_avc_profile_sends_the_spools_at_its_4_per_mille_resolution(machine):
     cfg = parse_config({"valves": {"profile": "avc"}}, "g.toml")
     b = Bench(machine, cfg)
@@ -424,6 +447,44 @@ def test_a_non_finite_clock_is_not_finite_and_sends_neutral_with_the_fail_safe_b
     r = b.core.report
     assert r.spool_permille == (0.0, 0.0, 0.0) and r.pose is None and r.cgd_velocity_m_s == (0.0, 0.0)
     assert b.core.commanded_rods == (0.0, 0.0, 0.0)
+
+
+def test_a_non_finite_clock_in_the_first_cycle_is_not_finite_alone(machine):
+    """The very first cycle with a NaN time (no earlier inputs to judge it with): NOT_FINITE alone, nothing sent
+    (the address is not claimed yet), and 0.2 s of good cycles after it add no other fault."""
+    b = Bench(machine)
+    out = b.cycle(t=math.nan)
+    assert out == [] and b.state is State.FAULT and b.faults == {Fault.NOT_FINITE}
+    assert b.core.report.spool_permille == (0.0, 0.0, 0.0) and b.core.report.pose is None
+    b.run(0.2)
+    assert b.faults == {Fault.NOT_FINITE}
+
+
+def test_a_non_finite_clock_does_not_count_the_last_cycles_events_again(machine):
+    """Four bad arm checksums in a row (a fifth would be CHECKSUM_ARM), then a cycle with a NaN time: NOT_FINITE
+    alone, the bad time stamp repeats no frame's event."""
+    b = Bench(machine)
+    b.to_active()
+    for _ in range(4):
+        frames = b.inputs()
+        frames[1] = (frames[1][0], frames[1][1][:7] + bytes((frames[1][1][7] ^ 0xFF,)), True)
+        b.cycle(replace=frames)
+    b.cycle(t=math.nan)
+    assert b.faults == {Fault.NOT_FINITE} and b.core.counters[RejectReason.BAD_CHECKSUM] == 4
+
+
+def test_the_rejected_frames_kept_are_the_last_256(machine):
+    """core.rejected_log keeps the last REJECTED_KEPT (256) rejections with their times, not more."""
+    from gateway.core import REJECTED_KEPT
+
+    b = Bench(machine)
+    for _ in range(REJECTED_KEPT + 20):
+        frames = b.inputs()
+        frames[1] = (frames[1][0], frames[1][1][:7] + bytes((frames[1][1][7] ^ 0xFF,)), True)
+        b.cycle(replace=frames)
+    assert REJECTED_KEPT == 256 and len(b.core.rejected_log) == 256
+    assert b.core.counters[RejectReason.BAD_CHECKSUM] == 276
+    assert b.core.rejected_log[0][0] == pytest.approx(0.2) and b.core.rejected_log[-1][0] == pytest.approx(2.75)
 
 
 def test_a_clock_that_steps_back_is_a_clock_fault_and_counted(machine):
@@ -984,6 +1045,235 @@ def test_a_rod_creeping_3_mm_s_with_every_valve_closed_is_not_responding(machine
     assert Fault.NOT_RESPONDING_STAND in b.faults and b.state is State.FAULT
 
 
+@pytest.mark.parametrize("lever", [-0.07, 0.07])
+def test_a_slow_boom_lagging_the_model_is_judged_by_its_own_sides_deadband_speed(machine, lever):
+    """Manual mode, the boom lever at 7 % (about 9 mm/s retracting, 5 mm/s extending), the boom rod 5.5 mm/s behind
+    the model for 6 s (a section whose deadband is wider than the file's). The twin allows the deadband tolerance's
+    speed of the side the spool opens: 12 ‰ of 250 L/min over 920 ‰ through the annulus retracting (6.0 mm/s),
+    the piston extending (3.5 mm/s). Retracting, the lag is within it: no fault; extending, it is not:
+    NOT_RESPONDING_BOOM."""
+    boom = machine.cylinders[0]
+    q = machine.hydraulics.valve_flow_l_min * 12.0 / (1000.0 - machine.hydraulics.valve_deadband_permille)
+    assert q / 60000.0 / boom.annulus_area_m2 == pytest.approx(0.0060, abs=5e-5)
+    assert q / 60000.0 / boom.piston_area_m2 == pytest.approx(0.0035, abs=5e-5)
+    b = Bench(machine)
+    b.to_ready()
+    b.run(0.04, buttons={MODE: 1})
+    b.run(0.04, buttons={})
+    b.run(0.04, buttons={ENABLE: 1})
+    b.stick(y=lever, buttons={ENABLE: 1})
+    start, t0, spools = b.rods[0], b.t, set()
+    for _ in range(600):
+        spools.add(b.valves(b.cycle())[0].spool_permille)
+        b.rods[0] -= math.copysign(0.0055 * CYCLE_S, lever)            # 5.5 mm/s behind the model
+        if b.state is not State.ACTIVE:
+            break
+    if lever < 0:
+        assert b.state is State.ACTIVE and not b.faults
+        assert (b.rods[0] - start) / (b.t - t0) == pytest.approx(-0.0092, abs=0.001)
+        assert -115 < min(spools) < -95                                   # open beyond the 80 ‰ deadband
+    else:
+        assert Fault.NOT_RESPONDING_BOOM in b.faults and b.state is State.FAULT
+
+
+def test_a_non_finite_calibrated_offset_refuses_that_sensors_readings(machine, caplog):
+    """A calibration built in code with a NaN boom offset: CONFIG, and every boom reading (finite on the bus, NaN
+    once the offset is subtracted) is refused as OUT_OF_RANGE_BOOM, so the boom is never seen (SENSOR_TIMEOUT_BOOM)
+    and no pose is formed; the arm's and the stand's readings are used. The journal's state lines list the faults
+    with their SPN and FMI, comma-separated; the cycle report carries its cycle's time."""
+    from gateway.calibration import Calibration
+
+    with caplog.at_level(logging.INFO, logger="gateway"):
+        b = Bench(machine, GatewayConfig(calibration=Calibration(sensor_offsets_m=(math.nan, 0.0, 0.0))))
+        b.run(0.3)
+    assert b.faults == {Fault.CONFIG, Fault.OUT_OF_RANGE_BOOM, Fault.SENSOR_TIMEOUT_BOOM}
+    assert [r.getMessage() for r in caplog.records if " state " in r.getMessage()] == [
+        "t=0.000 s state FAULT, faults: CONFIG (SPN 520302 FMI 13)",
+        "t=0.010 s state FAULT, faults: SENSOR_TIMEOUT_BOOM (SPN 520201 FMI 9), OUT_OF_RANGE_BOOM (SPN 520241 FMI 2), "
+        "CONFIG (SPN 520302 FMI 13)"]
+    assert b.core.report.now_s == pytest.approx(0.29)
+    assert b.core.report.pose is None and b.last_status()["CgdX"] == -32768
+    assert [e.initialised for e in b.core.estimators] == [False, True, True]
+
+
+def test_the_software_identification_names_the_package_and_the_dbc_with_its_version_and_digest(machine):
+    """SOFT (asked globally: a BAM): two fields, the package and its version, and the DBC the frames follow: its
+    file name, its VERSION ("1.0") and the first 16 hex digits of its sha256."""
+    import hashlib
+
+    from gateway import __version__, answers
+    from gateway.j1939 import PGN_TP_CM, PGN_TP_DT, reassemble_bam
+
+    b = Bench(machine)
+    b.run(0.3)
+    t0 = b.t
+    b.cycle(extra=[request(answers.PGN_SOFT, da=0xFF)])
+    b.run(1.0)
+    bam = [f for _, f in b.sent_since(t0) if parse_id(f.arbitration_id).pgn in (PGN_TP_CM, PGN_TP_DT)]
+    pgn, payload = reassemble_bam(bam)
+    with open(b.db.dbc_path, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()[:16]
+    assert pgn == answers.PGN_SOFT
+    assert answers.parse_software_id(payload) == [f"lp19-gateway {__version__}",
+                                                  f"DBC {b.db.dbc_path.name} 1.0 sha256 {digest}"]
+
+
+def test_the_coordinator_takes_learned_valves_once_at_each_rest_after_learning(machine):
+    """learned_version (what `gateway run` writes the learned file on) counts the times the coordinator took the
+    learners' valves: not while moving, once at the rest after each motion learned from (0, 1, 1, 2); with
+    [adaptation] enabled = false never."""
+    from gateway.adaptation import AdaptConfig
+
+    for enabled in (True, False):
+        b = Bench(machine, GatewayConfig(adaptation=AdaptConfig(enabled=enabled)))
+        b.to_active()
+        seen = []
+        for y in (0.5, -0.5):
+            b.run(1.5, y=y)
+            seen.append(b.core.learned_version)
+            b.run(0.5, y=0.0)
+            seen.append(b.core.learned_version)
+        assert b.state is State.ACTIVE and not b.faults
+        assert seen == ([0, 1, 1, 2] if enabled else [0, 0, 0, 0])
+
+
+LATE_GAPS = [0.010, 0.028, 0.043, 0.003, 0.010, 0.021, 0.006, 0.009]
+"""Cycle gaps of a loaded real-time host (3-43 ms), as in test_adaptation's late cycles."""
+
+
+def _twin_margin(machine, gaps: list[float], stamped: bool) -> float:
+    """Coordinated motion at full stick for 1.5 s with the gateway's cycles `gaps` apart and the rods (the twin's own
+    models, integrated in 1 ms steps) sampled by their sensors on their own 10 ms clock: the largest residual ratio
+    of the twin (1 alarms) after the first 0.2 s. stamped: each frame carries its receive time (the sample's)."""
+    b = Bench(machine)
+    b.to_active()
+    _twin_margin.core = b.core
+    core, lag = b.core, b.core.twin_cfg.lag_s
+    cap = machine.hydraulics.pump_capacity_l_min(core.config.diverter)
+    t, x, v, spools = round(b.t - CYCLE_S, 9), list(b.rods), list(b.v), [0, 0, 0]
+    sample, sent_t, counter, ratios = None, t, b.counter, []
+    d = math.exp(-0.001 / lag)
+    for n in range(150):
+        for _ in range(round(gaps[n % len(gaps)] / 0.001)):
+            for i, target in enumerate(pl.target_velocities(core.rod_models, spools, cap)):
+                x[i] += target * 0.001 + (v[i] - target) * lag * (1.0 - d)
+                v[i] = target + (v[i] - target) * d
+            t = round(t + 0.001, 9)
+            if round(t * 1000) % 10 == 0:
+                sample, counter = (list(x), t, counter), (counter + 1) % 16
+        frames = []
+        if sample is not None and sample[1] > sent_t:
+            sent_t = sample[1]
+            for i in range(3):
+                f = b.db.encode_sensor(i, sample[0][i], SensorStatus.OK, sample[2])
+                frames.append((f.arbitration_id, f.data, True) + ((sample[1],) if stamped else ()))
+        if n % 2 == 0:
+            f = b.db.encode_joystick(0.0, 1.0, {ENABLE: 1})
+            frames.append((f.arbitration_id, f.data, True))
+        spools = [f.spool_permille for f in b.valves(core.step(t, frames))]
+        assert core.report.state is State.ACTIVE, core.report.active_faults
+        ratios.append(max(verdict.ratio for verdict in core.twin_verdicts))
+    assert max(spools, key=abs) != 0
+    return max(ratios[20:])
+
+
+def _learned_error(core) -> tuple[float, float]:
+    """The learners' worst gain and deadband error against the machine file's valve (which the Bench's rods follow)."""
+    sides = [s for ln in core.learners for s in ln.sides]
+    return max(abs(s.gain - 1.0) for s in sides), max(abs(s.deadband_permille - 80.0) for s in sides)
+
+
+def test_readings_stamped_with_their_receive_time_are_matched_by_the_twin_at_that_time(machine):
+    """On a loaded host (cycles 3-43 ms apart) with the sensors on their own 10 ms clock, frames that carry their
+    receive time keep the twin's residual under 3 % of its allowance (about 1 %; matched at the cycle's time
+    instead it is 14 %, at the cycle's start 63 %). On a steady 10 ms clock without receive times each reading is
+    matched at its cycle's time: under 3 % too (as if received at the cycle's start: 9 %). The valve learners match
+    the readings the same way: with the late cycles they learn the rods' valve (the machine file's, which the rods
+    follow here) to 0.2 % and 0.5 ‰ (0.12 %, 0.32 ‰; matched at the cycle's time 0.31 %, 1.0 ‰)."""
+    assert _twin_margin(machine, LATE_GAPS, stamped=True) < 0.03
+    assert min(ln.updates for ln in _twin_margin.core.learners) >= 10
+    gain_error, deadband_error = _learned_error(_twin_margin.core)
+    assert gain_error < 0.002 and deadband_error < 0.5
+    assert _twin_margin(machine, [CYCLE_S], stamped=False) < 0.03
+
+
+def test_nothing_is_learned_once_the_enable_is_released(machine):
+    """The learners learn while ACTIVE (also from the rods' slowing after the stick is let go); the enable released
+    in motion (READY) ends it: after the window its cycle closes, the slowing rods' windows (their lag's tail lasts
+    about a second) teach nothing, and the coordinator has taken the valves learned before once."""
+    b = Bench(machine)
+    b.to_active()
+    b.run(1.5, y=0.5)
+    b.run(0.1, buttons={})                      # the window the release cycle closes may still be learned
+    assert b.state is State.READY and not b.faults and b.core.learned_version == 1
+    learned = [ln.updates for ln in b.core.learners]
+    assert min(learned) > 5
+    b.run(1.0)
+    assert [ln.updates for ln in b.core.learners] == learned and b.core.learned_version == 1
+
+
+def test_a_silent_sensor_is_extrapolated_for_the_configured_timeout(machine):
+    """sensor_timeout_periods = 8 (80 ms at the sensors' 10 ms), in a config built in code (parse_config sets the
+    filter's timeout itself): a silent arm sensor's rod keeps its velocity in the pose the coordinator plans with
+    for all of those 80 ms (the estimators take the supervisor's timeout, not their own 50 ms default), then
+    SENSOR_TIMEOUT_ARM."""
+    from gateway.safety import Limits
+
+    b = Bench(machine, GatewayConfig(safety=Limits(sensor_timeout_periods=8)))
+    b.to_active()
+    b.run(0.3, y=0.5)
+    before = b.core.report.pose.rod_velocity_m_s[1]
+    b.sensors_on[1] = False
+    b.run(0.07)
+    assert b.state is State.ACTIVE and not b.faults
+    assert abs(before) > 0.01 and b.core.report.pose.rod_velocity_m_s[1] == pytest.approx(before, rel=0.1)
+    b.run(0.02)
+    assert b.faults == {Fault.SENSOR_TIMEOUT_ARM}
+
+
+def test_the_state_lines_count_exactly_the_changes_they_did_not_log():
+    """The state journal's budget (a burst of 5, then one line a second): a change every 10 ms for 2.5 s gives
+    lines at 0-40 ms, then at 1.01 s and 2.01 s (the budget refills by 0.01 a cycle; its float sum reaches 1 one
+    cycle after the second) counting the 96 and 99 changes before them not logged; 48 are left when the changes
+    stop, and the line 0.51 s into the quiet spell (the next whole token) shows the state as it is, with the 47
+    changes before it not logged (the state it shows is the 48th)."""
+    from gateway.core import _StateLog
+
+    log = _StateLog()
+    lines = [(k, log.due(round(k * 0.01, 9), True)) for k in range(250)]
+    assert [(k, n) for k, n in lines if n is not None] == [(0, 0), (1, 0), (2, 0), (3, 0), (4, 0), (101, 96),
+                                                           (201, 99)]
+    assert log.skipped == 48
+    quiet = [(k, log.due(round(2.5 + k * 0.01, 9), False)) for k in range(200)]
+    assert [(k, n) for k, n in quiet if n is not None] == [(51, 47)]
+
+
+def test_a_sensor_fault_at_rest_gives_the_coordinator_that_rods_starting_valve_at_once(machine):
+    """Learned and taken at rest (the coordinator's boom and arm valves no longer the machine file's exactly), then
+    the arm sensor goes silent: SENSOR_TIMEOUT_ARM resets the arm's learner, and the coordinator takes the arm's
+    starting valve (the machine file's) in that cycle, with nothing else learned to wait for; the boom keeps its
+    learned valve."""
+    from gateway.valve import machine_valves
+
+    nominal = machine_valves(machine)[1]
+    spools = range(-1000, 1001, 25)
+
+    def flows(v):
+        return [v.flow_l_min(float(s)) for s in spools]
+
+    b = Bench(machine)
+    b.to_active()
+    b.run(1.5, y=0.5)
+    b.run(0.5, y=0.0)
+    valves = b.core.coordinator.valves
+    assert b.core.learned_version == 1 and flows(valves[1]) != flows(nominal) and flows(valves[0]) != flows(nominal)
+    b.sensors_on[1] = False
+    b.run(0.1)
+    assert b.faults == {Fault.SENSOR_TIMEOUT_ARM} and b.core.learned_version == 2
+    assert flows(b.core.coordinator.valves[1]) == flows(nominal)
+    assert flows(b.core.coordinator.valves[0]) == flows(valves[0])
+
+
 def test_rods_the_geometry_cannot_place_are_a_compute_fault(machine):
     b = Bench(machine)
     b.rods[1] = machine.cylinders[1].stroke_m                            # the arm out at its end, the boom low
@@ -1041,6 +1331,9 @@ def test_an_address_lost_to_a_lower_name_moves_the_gateway_to_diagnostics_only(m
     pgns = {parse_id(f.arbitration_id).pgn for f in late}
     assert not pgns & {parse_id(i).pgn for i in b.db.valve_ids}                   # ... and no valve setpoint
     assert parse_id(b.db.ids["GatewayStatus"]).pgn in pgns
+    status = [f for f in late if parse_id(f.arbitration_id).pgn == parse_id(b.db.ids["GatewayStatus"]).pgn]
+    assert {b.signals(f._replace(arbitration_id=b.db.ids["GatewayStatus"]))["GatewayState"]
+            for f in status} == {int(State.FAULT)}                              # the status as it was, moved
 
 
 def test_a_waiting_broadcast_answer_starts_with_the_cycles_own_frames(machine):
