@@ -2,7 +2,8 @@
 # Mutation testing of the motion path with mutmut 3 (issues 5 and 18), without touching the repo's config files.
 #
 #   bash benchmarks/mutation.sh [TARGET] [NAME ...]   # TARGET: safety (default), coordinator, valve, estimator,
-#                                                     # kinematics, codec, core, adaptation; NAMEs: only these
+#                                                     # kinematics, codec, core, adaptation, learned; NAMEs: only
+#                                                     # these (fnmatch patterns)
 #   MUTATION_SCALE=0.25 bash benchmarks/mutation.sh   # fewer hypothesis examples per test run (faster)
 #
 # Each target names the module(s) mutated and the tests run against the mutants (the selection that makes
@@ -19,7 +20,7 @@ set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 TARGET=safety
 case "${1:-}" in
-    safety|coordinator|valve|estimator|kinematics|codec|core|adaptation) TARGET="$1"; shift ;;
+    safety|coordinator|valve|estimator|kinematics|codec|core|adaptation|learned) TARGET="$1"; shift ;;
 esac
 # MUTATE: globs for only_mutate; TESTS: the pytest selection run against each mutant (files are copied).
 case "$TARGET" in
@@ -51,6 +52,11 @@ tests/test_motion.py tests/test_kinematics_behaviour.py" ;;
         # the learner's own tests: synthetic rods, the rig on the simulated machine, the learned file
         MUTATE="gateway/adaptation.py gateway/learned.py"
         TESTS="tests/test_adaptation.py" ;;
+    learned)
+        # the learned check (issue 11): its functions in adaptation.py and core.py, against its own tests; run
+        # it with the names of those functions (see docs/verification.md), the other mutants are other targets'
+        MUTATE="gateway/adaptation.py gateway/core.py"
+        TESTS="tests/test_learned_check.py tests/test_core_behaviour.py tests/test_adaptation.py" ;;
     core)
         MUTATE="gateway/core.py"
         # the Rig tests that reach the network, names, talkers and journal parts of core.py, and the learner's tests

@@ -196,8 +196,21 @@ def test_a_fault_of_the_rod_ends_its_check_until_its_learner_has_converged_again
     assert core.learned_twins[0] is not None and core.learned_twins[2] is not None
     assert math.sqrt(core.learners[1].sides[0].p_gg) == pytest.approx(TWIN.gain_tolerance / 2.0)
     lines = [r.getMessage() for r in caplog.records if "learned valve" in r.getMessage()]
-    assert len(lines) == 1 and "the arm rod disagrees with its learned valve (ratio 1." in lines[0]
-    assert "against the machine file's): NOT_RESPONDING" in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("t=1.")
+    assert " s the arm rod disagrees with its learned valve (ratio 1." in lines[0]
+    assert lines[0].endswith(" against the machine file's): NOT_RESPONDING")
+
+
+def test_a_rod_is_checked_although_the_rod_before_it_is_not_armed(machine, warm):
+    """The boom's learner not converged (its check off), the arm's and the stand's armed: case 625's arm fault is
+    still caught by the arm's learned check within 0.5 s."""
+    import copy
+
+    partial = copy.deepcopy(warm)
+    for side in partial[0].sides:
+        side.p_gg, side.p_dd = 0.04 ** 2, 6.0 ** 2
+    first, faults, core = _case(machine, partial, 625)
+    assert first is not None and first < 0.5 and faults == ("NOT_RESPONDING_ARM",)
 
 
 def test_manual_mode_arms_the_check_mid_motion_without_a_false_alarm(machine, monkeypatch):
