@@ -233,18 +233,33 @@ def learned_check(learner: RodLearner, cfg: AdaptConfig, twin: TwinConfig) -> Le
                         (speeds[0], speeds[1]))
 
 
+def in_uncertain_zone(learner: RodLearner, cfg: AdaptConfig, deadband_tol: float, spool_permille: float) -> bool:
+    """The spool open but within the deadband's uncertain zone, where the flow is not yet linear in it."""
+    s = spool_permille
+    return s != 0.0 and abs(s) <= learner.nominal_deadband_permille + deadband_tol + cfg.uncertain_margin_permille
+
+
+def in_cushion(learner: RodLearner, cfg: AdaptConfig, reading_m: float | None) -> bool:
+    """The rod's reading within cfg.cushion_m of a stroke end (False without a reading)."""
+    return reading_m is not None and (learner.cylinder.stroke_m - reading_m < cfg.cushion_m
+                                      or reading_m < cfg.cushion_m)
+
+
+def near_pump_limit(valves: Sequence[ValveCharacteristic], spools_permille: Sequence[float],
+                    pump_l_min: float, cfg: AdaptConfig) -> bool:
+    """The spools' modelled demand through these valves above cfg.pump_margin of the pump's flow."""
+    demand = sum(abs(v.flow_l_min(float(s))) for v, s in zip(valves, spools_permille))
+    return demand > cfg.pump_margin * pump_l_min
+
+
 def learned_model_holds(learner: RodLearner, cfg: AdaptConfig, deadband_tol: float, spool_permille: float,
                         reading_m: float | None, pump_limited: bool) -> bool:
     """Whether this cycle lies where the learner learns (outside the deadband's uncertain zone and the stroke
     cushions, the pump not near its limit): only there is the learned check held to the learner's spread; elsewhere
     it allows what the machine file's twin allows (a real valve's flow near its deadband edge, an end cushion and
     the pump's flow sharing are not in the learned model)."""
-    if pump_limited:
-        return False
-    s = spool_permille
-    if s != 0.0 and abs(s) <= learner.nominal_deadband_permille + deadband_tol + cfg.uncertain_margin_permille:
-        return False
-    return reading_m is None or cfg.cushion_m <= reading_m <= learner.cylinder.stroke_m - cfg.cushion_m
+    return not (pump_limited or in_uncertain_zone(learner, cfg, deadband_tol, spool_permille)
+                or in_cushion(learner, cfg, reading_m))
 
 
 def _clamp(side: SideEstimate, nominal_deadband: float, gain_tol: float, deadband_tol: float) -> None:
@@ -261,13 +276,11 @@ def step(learner: RodLearner, cfg: AdaptConfig, lag_s: float, gain_tol: float, d
     it) when every cycle of the window was `fit` (the caller's conditions: ACTIVE, no fault, no twin alarm, pump
     margin) and clean here. True if it learned."""
     s = spool_permille
-    zone = learner.nominal_deadband_permille + deadband_tol + cfg.uncertain_margin_permille
-    if s != 0.0 and abs(s) <= zone:
+    if in_uncertain_zone(learner, cfg, deadband_tol, s):
         learner.clean_since_s = None
     elif learner.clean_since_s is None:
         learner.clean_since_s = now_s
-    cyl = learner.cylinder
-    if reading_m is not None and (cyl.stroke_m - reading_m < cfg.cushion_m or reading_m < cfg.cushion_m):
+    if in_cushion(learner, cfg, reading_m):
         fit = False
     if dt_s > 0.0:
         if dt_s != learner.decay_dt_s:
@@ -337,5 +350,6 @@ def _update(learner: RodLearner, cfg: AdaptConfig, gain_tol: float, deadband_tol
     return True
 
 
-__all__ = ["AdaptConfig", "BOUNDS", "LearnedCheck", "ONE_SIDED", "RodLearner", "SideEstimate", "learned_check",
-           "learned_model_holds", "learned_sides", "learners", "reset", "step", "valve"]
+__all__ = ["AdaptConfig", "BOUNDS", "LearnedCheck", "ONE_SIDED", "RodLearner", "SideEstimate", "in_cushion",
+           "in_uncertain_zone", "learned_check", "learned_model_holds", "learned_sides", "learners",
+           "near_pump_limit", "reset", "step", "valve"]

@@ -515,8 +515,7 @@ class GatewayCore:
         models = self._learned_models
         targets = pl.target_velocities(models, spools, pump_l_min)
         cfg = self.config.adaptation
-        demand = sum(abs(m.valve.flow_l_min(float(s))) for m, s in zip(models, spools))
-        pump_limited = demand > cfg.pump_margin * pump_l_min
+        pump_limited = ad.near_pump_limit([m.valve for m in models], spools, pump_l_min, cfg)
         verdicts = list(self.learned_verdicts)
         for i, (twin, check, source) in enumerate(zip(self.learned_twins, self._learned_checks, safety.CYLINDERS)):
             if twin is None or check is None:
@@ -550,8 +549,7 @@ class GatewayCore:
         cfg, twin = self.config.adaptation, self.twin_cfg
         fit = self.supervisor.state == safety.State.ACTIVE and not self.supervisor.active
         if fit and any(spools):
-            demand = sum(abs(m.valve.flow_l_min(float(s))) for m, s in zip(self.rod_models, spools))
-            fit = demand <= cfg.pump_margin * pump_l_min
+            fit = not ad.near_pump_limit([m.valve for m in self.rod_models], spools, pump_l_min, cfg)
         learned = False
         for i, (learner, source) in enumerate(zip(self.learners, safety.CYLINDERS)):
             if source in latched:
@@ -577,15 +575,16 @@ class GatewayCore:
         valves = tuple(ad.valve(learner, min_flow) for learner in self.learners)
         self.coordinator = self.coordinator.with_valves(valves)
         self._learned_models = tuple(pl.RodModel(v, c) for v, c in zip(valves, self.machine.cylinders))
+        verdicts = list(self.learned_verdicts)
         for i, learner in enumerate(self.learners):
             check = ad.learned_check(learner, self.config.adaptation, self.twin_cfg)
             self._learned_checks[i] = check
             if check is None:
                 self.learned_twins[i] = None
-                self.learned_verdicts = tuple(pl.QUIET if k == i else v for k, v in enumerate(self.learned_verdicts))
-                self._learned_alarmed[i] = False
+                verdicts[i], self._learned_alarmed[i] = pl.QUIET, False
             elif self.learned_twins[i] is None:      # from the twin's rod velocity: manual mode arms it mid-motion
                 self.learned_twins[i] = pl.RodTwin(v_model_m_s=self.twins[i].v_model_m_s)
+        self.learned_verdicts = tuple(verdicts)
 
     def adopt_learners(self, learners: Sequence[ad.RodLearner]) -> None:
         """Start from learners that converged earlier (what they estimate and how sure they are), and plan and
