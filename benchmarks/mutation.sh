@@ -5,6 +5,10 @@
 #                                                     # kinematics, codec, core, adaptation, learned; NAMEs: only
 #                                                     # these (fnmatch patterns)
 #   MUTATION_SCALE=0.25 bash benchmarks/mutation.sh   # fewer hypothesis examples per test run (faster)
+#   MUTATION_SEED="DIR ..." bash benchmarks/mutation.sh core
+#       # start from the verdicts of earlier runs of this target (their results directories; a later one's verdict
+#       # wins): a mutant of a function unchanged since keeps its killed verdict, every other mutant (survivors,
+#       # timeouts, new or changed functions, not reached) is run
 #
 # Each target names the module(s) mutated and the tests run against the mutants (the selection that makes
 # one run practical on a 2-core machine); results go to $MUTATION_DIR (default /tmp/lp19-mutation-TARGET).
@@ -49,9 +53,10 @@ tests/test_motion.py tests/test_kinematics_behaviour.py" ;;
         MUTATE="gateway/codec.py gateway/frames.py gateway/integrity.py gateway/layout.py"
         TESTS="tests/test_codec.py tests/test_codec_behaviour.py tests/test_valve_profile_behaviour.py" ;;
     adaptation)
-        # the learner's own tests: synthetic rods, the rig on the simulated machine, the learned file
+        # the learner's own tests (synthetic rods, the rig on the simulated machine, the learned file) and the
+        # learned check's (learned_check, learned_rule and the rules they share with the learner)
         MUTATE="gateway/adaptation.py gateway/learned.py"
-        TESTS="tests/test_adaptation.py" ;;
+        TESTS="tests/test_adaptation.py tests/test_learned_check.py" ;;
     learned)
         # the learned check (issue 11): its functions in adaptation.py and core.py, against its own tests; run
         # it with the names of those functions (see docs/verification.md), the other mutants are other targets'
@@ -59,12 +64,12 @@ tests/test_motion.py tests/test_kinematics_behaviour.py" ;;
         TESTS="tests/test_learned_check.py tests/test_core_behaviour.py tests/test_adaptation.py" ;;
     core)
         MUTATE="gateway/core.py"
-        # the Rig tests that reach the network, names, talkers and journal parts of core.py, and the learner's tests
-        # (the core's _adapt and _apply_learned); not test_properties.py (each run would take minutes) nor the
-        # real-time test_gateway_harness.py
+        # the Rig tests that reach the network, names, talkers and journal parts of core.py, the learner's tests
+        # (the core's _adapt and _apply_learned) and the learned check's (_check_learned); not test_properties.py
+        # (each run would take minutes) nor the real-time test_gateway_harness.py
         TESTS="tests/test_core_behaviour.py tests/test_gateway_inputs.py tests/test_gateway_faults.py
 tests/test_controlled_stop.py tests/test_network.py tests/test_input_names.py tests/test_gateway_talkers.py
-tests/test_joystick_interop.py tests/test_state_log.py tests/test_adaptation.py" ;;
+tests/test_joystick_interop.py tests/test_state_log.py tests/test_adaptation.py tests/test_learned_check.py" ;;
 esac
 WORK="${MUTATION_DIR:-/tmp/lp19-mutation-$TARGET}"
 PY="${PYTHON:-$REPO/.venv/bin/python}"
@@ -99,6 +104,39 @@ EOF
     for t in $SELECTION; do echo "    $t"; done
 } > "$WORK/setup.cfg"
 cd "$WORK"
+if [ -n "${MUTATION_SEED:-}" ]; then
+    # mutmut 3.10 keeps a verdict while its function's source hash is unchanged and re-runs only mutants without one;
+    # the seeded files are older than the copied sources, so mutmut regenerates the mutants and merges by that hash
+    set -f
+    "$PY" - "$WORK" $MUTATE -- $MUTATION_SEED <<'PYEOF'
+import json, os, shutil, sys
+work, rest = sys.argv[1], sys.argv[2:]
+split = rest.index("--")
+modules, seeds = rest[:split], rest[split + 1:]
+for module in modules:
+    merged = None
+    for seed in seeds:
+        meta = os.path.join(seed, "mutants", module + ".meta")
+        if not os.path.exists(meta):
+            continue
+        data = json.load(open(meta))
+        if merged is None:
+            merged, source = data, seed
+        elif data["hash_by_function_name"] == merged["hash_by_function_name"]:
+            merged["exit_code_by_key"].update({k: v for k, v in data["exit_code_by_key"].items() if v is not None})
+    if merged is None:
+        continue
+    kept = {k: (v if v == 1 else None) for k, v in merged["exit_code_by_key"].items()}
+    merged["exit_code_by_key"] = kept
+    out = os.path.join(work, "mutants", module)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    shutil.copy2(os.path.join(source, "mutants", module), out)
+    json.dump(merged, open(out + ".meta", "w"))
+    os.utime(out, (0, 0))
+    print(f"seeded {module}: {sum(v == 1 for v in kept.values())} killed verdicts from {' '.join(seeds)}")
+PYEOF
+    set +f
+fi
 export LP19_HYPOTHESIS_SCALE="${MUTATION_SCALE:-1}"
 start=$(date +%s)
 echo "target $TARGET: mutating $MUTATE; tests:$SELECTION"

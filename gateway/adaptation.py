@@ -207,29 +207,28 @@ class LearnedCheck:
 def learned_check(learner: RodLearner, cfg: AdaptConfig, twin: TwinConfig) -> LearnedCheck | None:
     """The check against what the rod's learner holds, or None until both its sides have converged (spread within
     cfg's converged_* limits, and neither estimate held at the bound of what may be learned, where the spread no
-    longer says how far the truth may lie)."""
+    longer says how far the truth may lie: _clamp puts an estimate exactly on that bound)."""
     if not cfg.check:
         return None
+    gain_lo, gain_hi = 1.0 - twin.gain_tolerance, 1.0 + twin.gain_tolerance
+    nominal, deadband_tol = learner.nominal_deadband_permille, twin.deadband_tolerance_permille
+    deadband_lo, deadband_hi = nominal - deadband_tol, nominal + deadband_tol
     spreads = []
     for side in learner.sides:
         gain_sd, deadband_sd = math.sqrt(max(side.p_gg, 0.0)), math.sqrt(max(side.p_dd, 0.0))
         if gain_sd > cfg.converged_gain_sd or deadband_sd > cfg.converged_deadband_sd_permille:
             return None
-        if (abs(side.gain - 1.0) >= twin.gain_tolerance - 1e-9
-                or abs(side.deadband_permille - learner.nominal_deadband_permille)
-                >= twin.deadband_tolerance_permille - 1e-9):
+        if not (gain_lo < side.gain < gain_hi and deadband_lo < side.deadband_permille < deadband_hi):
             return None
         spreads.append((gain_sd, deadband_sd))
     k = cfg.check_sigmas
     gain_tol = max(cfg.check_gain_floor, k * max(g for g, _ in spreads))
+    tols = [max(cfg.check_deadband_floor_permille, k * deadband_sd) for _, deadband_sd in spreads]
     speeds = []
-    deadband_tol = 0.0
-    for sign, side, (_, deadband_sd) in zip((1.0, -1.0), learner.sides, spreads):
-        tol = max(cfg.check_deadband_floor_permille, k * deadband_sd)
-        deadband_tol = max(deadband_tol, tol)
+    for sign, side, tol in zip((1.0, -1.0), learner.sides, tols):
         q = side.gain * learner.nominal_full_l_min * tol / (SPOOL_FULL - side.deadband_permille)
         speeds.append(abs(velocity_for_flow_m_s(learner.cylinder, sign * q)))
-    return LearnedCheck(replace(twin, gain_tolerance=gain_tol, deadband_tolerance_permille=deadband_tol),
+    return LearnedCheck(replace(twin, gain_tolerance=gain_tol, deadband_tolerance_permille=max(tols)),
                         (speeds[0], speeds[1]))
 
 
@@ -260,6 +259,21 @@ def learned_model_holds(learner: RodLearner, cfg: AdaptConfig, deadband_tol: flo
     the pump's flow sharing are not in the learned model)."""
     return not (pump_limited or in_uncertain_zone(learner, cfg, deadband_tol, spool_permille)
                 or in_cushion(learner, cfg, reading_m))
+
+
+def learned_rule(check: LearnedCheck, learner: RodLearner, cfg: AdaptConfig, twin: TwinConfig,
+                 twin_open_speeds_m_s: tuple[float, float], spool_permille: float, reading_m: float | None,
+                 pump_limited: bool) -> tuple[TwinConfig, float]:
+    """The settings and the deadband's speed the learned check judges this cycle with: the learner's where its
+    model holds (learned_model_holds), the machine file's twin's elsewhere; the open side's speed (extend for a
+    positive spool, retract for a negative one), 0 with the valve closed."""
+    if learned_model_holds(learner, cfg, twin.deadband_tolerance_permille, spool_permille, reading_m, pump_limited):
+        settings, speeds = check.twin, check.open_speeds_m_s
+    else:
+        settings, speeds = twin, twin_open_speeds_m_s
+    if spool_permille == 0.0:
+        return settings, 0.0
+    return settings, speeds[0 if spool_permille > 0.0 else 1]
 
 
 def _clamp(side: SideEstimate, nominal_deadband: float, gain_tol: float, deadband_tol: float) -> None:

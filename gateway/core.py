@@ -216,7 +216,6 @@ class GatewayCore:
         self._learned_models = self.rod_models
         """The valves the coordinator plans with, as the learned check's rod models."""
         self.learned_verdicts: tuple[pl.RodVerdict, ...] = (pl.QUIET,) * n
-        self._learned_alarmed = [False] * n
         self._learned_pending = False
         """Learned since the coordinator last took the learners' valves: it takes them at rest, so that
         a line is planned with one model from its start to its stop (a model changing under the path hold's
@@ -522,22 +521,16 @@ class GatewayCore:
                 continue
             if source in latched:
                 self.learned_twins[i] = self._learned_checks[i] = None
-                verdicts[i], self._learned_alarmed[i] = pl.QUIET, False
+                verdicts[i] = pl.QUIET
                 continue
-            s = spools[i]
-            side = 0 if s > 0 else 1
-            if ad.learned_model_holds(self.learners[i], cfg, self.twin_cfg.deadband_tolerance_permille, s,
-                                      twin.reading_m, pump_limited):
-                tcfg, open_speed = check.twin, 0.0 if s == 0 else check.open_speeds_m_s[side]
-            else:
-                tcfg, open_speed = self.twin_cfg, 0.0 if s == 0 else self._open_speeds[i][side]
+            tcfg, open_speed = ad.learned_rule(check, self.learners[i], cfg, self.twin_cfg, self._open_speeds[i],
+                                               float(spools[i]), twin.reading_m, pump_limited)
             v = pl.step(twin, tcfg, dt_s, targets[i], open_speed, readings[i], now_s, False,
                         self._twin_windows, self.reading_age_s[i])
-            if v.alarm and not self._learned_alarmed[i]:
+            if v.alarm:                              # once: the alarm latches the rod's fault, which ends this check
                 LOG.error("t=%.3f s the %s rod disagrees with its learned valve (ratio %.2f against the learner's "
                           "spread; %.2f against the machine file's): NOT_RESPONDING", now_s, ACTUATORS[i].name,
                           v.ratio, self.twin_verdicts[i].ratio)
-            self._learned_alarmed[i] = v.alarm
             verdicts[i] = v
         self.learned_verdicts = tuple(verdicts)
 
@@ -571,8 +564,8 @@ class GatewayCore:
         """The coordinator with the learners' valves (the twin keeps the machine file's); the learned check with
         them for each rod whose learner has converged."""
         self.learned_version += 1
-        min_flow = self.rod_models[0].valve.min_flow_l_min
-        valves = tuple(ad.valve(learner, min_flow) for learner in self.learners)
+        valves = tuple(ad.valve(learner, model.valve.min_flow_l_min)
+                       for learner, model in zip(self.learners, self.rod_models))
         self.coordinator = self.coordinator.with_valves(valves)
         self._learned_models = tuple(pl.RodModel(v, c) for v, c in zip(valves, self.machine.cylinders))
         verdicts = list(self.learned_verdicts)
@@ -581,7 +574,7 @@ class GatewayCore:
             self._learned_checks[i] = check
             if check is None:
                 self.learned_twins[i] = None
-                verdicts[i], self._learned_alarmed[i] = pl.QUIET, False
+                verdicts[i] = pl.QUIET
             elif self.learned_twins[i] is None:      # from the twin's rod velocity: manual mode arms it mid-motion
                 self.learned_twins[i] = pl.RodTwin(v_model_m_s=self.twins[i].v_model_m_s)
         self.learned_verdicts = tuple(verdicts)

@@ -15,16 +15,19 @@ Every cycle is recorded: ``rig.history`` holds (t, frames received, frames sent,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
-from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, OtherFrame, ValveFrame, frame_crc
+from gateway import plausibility as pl
+from gateway.codec import SENSOR_MESSAGES, GatewayDatabase, OtherFrame, SensorStatus, ValveFrame, frame_crc
 from gateway.config import GatewayConfig, frame_database
 from gateway.core import GatewayCore
 from gateway.j1939 import Dm1Message, Frame, parse_id, read_dm1s
 from gateway.kinematics.geometry import Machine
 from gateway.safety import State
 from sim import machine as mach
+from sim.machine import extensions_at
 from sim.node import NodeConfig, SimNode
 from sim.operators import JoystickCommand, OperatorState
 from sim.scenarios import pump_capacity_l_min
@@ -41,6 +44,115 @@ NEUTRAL = JoystickCommand()
 ENABLED = JoystickCommand(0.0, 0.0, {ENABLE: 1})
 PUSH = JoystickCommand(0.0, 1.0, {ENABLE: 1})
 """Y full forward with enable held: the CGD moves out toward the tree in coordinated mode."""
+
+
+MODE = 2
+"""BJM1 button of the mode toggle in the default config (ENABLE: the enable's)."""
+STAND_EXTEND, STAND_RETRACT = 3, 4
+
+
+class Bench:
+    """One GatewayCore stepped by hand, without the simulated machine: three healthy sensors every cycle at a pose
+    that moves as the sent valve frames ask (the twin's own rod models), the BJM1 every other cycle (20 ms)."""
+
+    def __init__(self, machine, config: GatewayConfig | None = None, reach_m: float = 6.0,
+                 height_m: float | None = None) -> None:
+        self.machine = machine
+        self.core = GatewayCore(config or GatewayConfig(), machine)
+        self.db = self.core.db
+        h = machine.approach.height_m if height_m is None else height_m
+        self.rods = list(extensions_at(machine, reach_m, h))
+        self.v = [0.0, 0.0, 0.0]
+        self.k = 0
+        self.counter = 0
+        self.x, self.y, self.buttons = 0.0, 0.0, {}
+        self.sensors_on = [True, True, True]
+        self.joystick_on = True
+        self.history: list[tuple[float, list]] = []
+
+    @property
+    def t(self) -> float:
+        return round(self.k * CYCLE_S, 9)
+
+    def raw(self, frame) -> tuple[int, bytes, bool]:
+        return frame.arbitration_id, frame.data, True
+
+    def inputs(self) -> list[tuple[int, bytes, bool]]:
+        frames = [self.raw(self.db.encode_sensor(i, self.rods[i], SensorStatus.OK, self.counter))
+                  for i in range(3) if self.sensors_on[i]]
+        self.counter = (self.counter + 1) % 16
+        if self.joystick_on and self.k % 2 == 0:
+            frames.append(self.raw(self.db.encode_joystick(self.x, self.y, self.buttons)))
+        return frames
+
+    def cycle(self, extra=(), replace=None, t: float | None = None) -> list:
+        frames = self.inputs() if replace is None else list(replace)
+        frames += list(extra)
+        now = self.t if t is None else t
+        out = self.core.step(now, frames)
+        self.history.append((now, out))
+        self.k += 1
+        # the rods move as the valve frames sent ask (the twin's own rod models, first-order lag)
+        spools = [f.spool_permille for f in self.valves(out)] or [0, 0, 0]
+        cap = self.machine.hydraulics.pump_capacity_l_min(self.core.config.diverter)
+        decay = math.exp(-CYCLE_S / self.core.twin_cfg.lag_s)
+        for i, target in enumerate(pl.target_velocities(self.core.rod_models, spools, cap)):
+            self.v[i] = target + (self.v[i] - target) * decay
+            if self.v[i]:
+                self.rods[i] = min(max(self.rods[i] + self.v[i] * CYCLE_S, 0.0), self.machine.cylinders[i].stroke_m)
+        return out
+
+    def run(self, seconds: float, **stick) -> list:
+        if stick:
+            self.stick(**stick)
+        out = []
+        for _ in range(round(seconds / CYCLE_S)):
+            out = self.cycle()
+        return out
+
+    def stick(self, x: float | None = None, y: float | None = None, buttons: dict | None = None) -> None:
+        if x is not None:
+            self.x = x
+        if y is not None:
+            self.y = y
+        if buttons is not None:
+            self.buttons = buttons
+
+    @property
+    def state(self) -> State:
+        return self.core.report.state
+
+    @property
+    def faults(self) -> frozenset:
+        return self.core.report.active_faults
+
+    def to_ready(self) -> None:
+        self.run(0.05, x=0.0, y=0.0, buttons={})
+        assert self.state is State.READY, self.faults
+
+    def to_active(self) -> None:
+        self.to_ready()
+        self.run(0.04, buttons={ENABLE: 1})
+        assert self.state is State.ACTIVE, self.faults
+
+    def valves(self, out) -> list[ValveFrame]:
+        got = [self.db.decode(f.arbitration_id, f.data) for f in out if f.arbitration_id in self.db.valve_ids]
+        assert all(isinstance(v, ValveFrame) for v in got), got
+        return got
+
+    def named(self, out, name: str) -> list:
+        return [f for f in out if f.arbitration_id == self.db.ids[name]]
+
+    def signals(self, frame) -> dict:
+        d = self.db.decode(frame.arbitration_id, frame.data)
+        assert isinstance(d, OtherFrame), d
+        return d.signals
+
+    def sent_since(self, t0: float) -> list:
+        return [(t, f) for t, out in self.history if t >= t0 - 1e-9 for f in out]
+
+    def last_status(self) -> dict:
+        return self.signals([f for _, out in self.history for f in self.named(out, "GatewayStatus")][-1])
 
 
 def same_message(db: GatewayDatabase, arbitration_id: int, name: str) -> bool:
@@ -276,3 +388,20 @@ __all__ = [
     "bad_crc", "counters_frames", "dm1_messages", "is_joystick", "is_sensor", "map_frames", "resealed_sensor",
     "same_message", "seal", "sensor_fields", "valve_frames", "valve_spools",
 ]
+
+
+def adopt_converged(core: GatewayCore, gain: float = 1.0, deadband_permille: float = 80.0) -> GatewayCore:
+    """core from learners converged (0.4 % and 0.8 per mille spread) on `gain` x the machine file's flow and
+    `deadband_permille`, both sides of every rod: the learned check armed on every rod, at its 2 % / 3 per mille
+    floors (adaptation.learned_check)."""
+    import copy
+
+    learners = copy.deepcopy(core.learners)
+    for learner in learners:
+        for side in learner.sides:
+            side.gain, side.deadband_permille = gain, deadband_permille
+            side.p_gg, side.p_gd, side.p_dd = 0.004 ** 2, 0.0, 0.8 ** 2
+        learner.updates = 50
+    core.adopt_learners(learners)
+    assert all(t is not None for t in core.learned_twins)
+    return core

@@ -670,3 +670,15 @@ def test_the_learned_files_journal_lines_read_in_full(machine, tmp_path, caplog)
     assert not saver.flush(rig.core)
     assert [r.getMessage() for r in caplog.records if r.levelname == "ERROR"] == [
         f"learned file {bad}: cannot write ({saver.failed}); no more attempts until restart"]
+
+
+def test_the_pump_counts_as_near_its_limit_only_above_the_margin():
+    """near_pump_limit (the learner's and the learned check's rule): two sections of 100 L/min at full spool, no
+    deadband, a 100 L/min pump and the 90 % margin: 450 + 450 per mille (exactly 90 L/min, either sign) is not near
+    it, one per mille more is; closed valves never are."""
+    cfg = ad.AdaptConfig()
+    valves = [ValveCharacteristic(100.0, 0.0), ValveCharacteristic(100.0, 0.0)]
+    assert not ad.near_pump_limit(valves, [450, -450], 100.0, cfg)
+    assert ad.near_pump_limit(valves, [451, -450], 100.0, cfg)
+    assert ad.near_pump_limit(valves, [-450, -451], 100.0, cfg)
+    assert not ad.near_pump_limit(valves, [0, 0], 0.0, cfg)

@@ -2,8 +2,8 @@
 the frames of every cycle and their periods, what the valves get in each state, which fault a given input
 raises, the reject counters, the final clamp, the AVC profile's resolution, and the journal lines.
 
-The inputs are built here with the gateway's own GatewayDatabase: three healthy sensors every 10 ms at a fixed
-pose (the rods do not move, so these tests stay short of the twin's not-responding window) and the BJM1 every
+The inputs come from gateway_helpers.Bench, built with the gateway's own GatewayDatabase: three healthy sensors
+every 10 ms at a pose that moves as the sent valve frames ask (the twin's own rod models) and the BJM1 every
 20 ms. Each test builds its own core (building it is part of what is checked).
 """
 
@@ -15,123 +15,13 @@ import math
 
 import pytest
 
-from gateway.codec import (COUNTER_SIGNALS, ActiveMode, OtherFrame, Rejected, RejectReason, SensorStatus, ValveFrame,
-                           ValveState)
+from gateway.codec import COUNTER_SIGNALS, ActiveMode, Rejected, RejectReason, SensorStatus, ValveState
 from gateway.config import GatewayConfig, parse_config
 from gateway import plausibility as pl
-from gateway.core import GatewayCore
 from gateway.j1939 import parse_id, read_dm1s
 from gateway.safety import Fault, State
-from sim.machine import extensions_at
 
-CYCLE_S = 0.01
-ENABLE, MODE = 1, 2
-"""BJM1 buttons of the enable and the mode toggle in the default config."""
-STAND_EXTEND, STAND_RETRACT = 3, 4
-
-
-class Bench:
-    """One GatewayCore stepped by hand: sensors every cycle, the BJM1 every other cycle (20 ms)."""
-
-    def __init__(self, machine, config: GatewayConfig | None = None, reach_m: float = 6.0,
-                 height_m: float | None = None) -> None:
-        self.machine = machine
-        self.core = GatewayCore(config or GatewayConfig(), machine)
-        self.db = self.core.db
-        h = machine.approach.height_m if height_m is None else height_m
-        self.rods = list(extensions_at(machine, reach_m, h))
-        self.v = [0.0, 0.0, 0.0]
-        self.k = 0
-        self.counter = 0
-        self.x, self.y, self.buttons = 0.0, 0.0, {}
-        self.sensors_on = [True, True, True]
-        self.joystick_on = True
-        self.history: list[tuple[float, list]] = []
-
-    @property
-    def t(self) -> float:
-        return round(self.k * CYCLE_S, 9)
-
-    def raw(self, frame) -> tuple[int, bytes, bool]:
-        return frame.arbitration_id, frame.data, True
-
-    def inputs(self) -> list[tuple[int, bytes, bool]]:
-        frames = [self.raw(self.db.encode_sensor(i, self.rods[i], SensorStatus.OK, self.counter))
-                  for i in range(3) if self.sensors_on[i]]
-        self.counter = (self.counter + 1) % 16
-        if self.joystick_on and self.k % 2 == 0:
-            frames.append(self.raw(self.db.encode_joystick(self.x, self.y, self.buttons)))
-        return frames
-
-    def cycle(self, extra=(), replace=None, t: float | None = None) -> list:
-        frames = self.inputs() if replace is None else list(replace)
-        frames += list(extra)
-        now = self.t if t is None else t
-        out = self.core.step(now, frames)
-        self.history.append((now, out))
-        self.k += 1
-        # the rods move as the valve frames sent ask (the twin's own rod models, first-order lag)
-        spools = [f.spool_permille for f in self.valves(out)] or [0, 0, 0]
-        cap = self.machine.hydraulics.pump_capacity_l_min(self.core.config.diverter)
-        decay = math.exp(-CYCLE_S / self.core.twin_cfg.lag_s)
-        for i, target in enumerate(pl.target_velocities(self.core.rod_models, spools, cap)):
-            self.v[i] = target + (self.v[i] - target) * decay
-            if self.v[i]:
-                self.rods[i] = min(max(self.rods[i] + self.v[i] * CYCLE_S, 0.0), self.machine.cylinders[i].stroke_m)
-        return out
-
-    def run(self, seconds: float, **stick) -> list:
-        if stick:
-            self.stick(**stick)
-        out = []
-        for _ in range(round(seconds / CYCLE_S)):
-            out = self.cycle()
-        return out
-
-    def stick(self, x: float | None = None, y: float | None = None, buttons: dict | None = None) -> None:
-        if x is not None:
-            self.x = x
-        if y is not None:
-            self.y = y
-        if buttons is not None:
-            self.buttons = buttons
-
-    @property
-    def state(self) -> State:
-        return self.core.report.state
-
-    @property
-    def faults(self) -> frozenset:
-        return self.core.report.active_faults
-
-    def to_ready(self) -> None:
-        self.run(0.05, x=0.0, y=0.0, buttons={})
-        assert self.state is State.READY, self.faults
-
-    def to_active(self) -> None:
-        self.to_ready()
-        self.run(0.04, buttons={ENABLE: 1})
-        assert self.state is State.ACTIVE, self.faults
-
-    def valves(self, out) -> list[ValveFrame]:
-        got = [self.db.decode(f.arbitration_id, f.data) for f in out if f.arbitration_id in self.db.valve_ids]
-        assert all(isinstance(v, ValveFrame) for v in got), got
-        return got
-
-    def named(self, out, name: str) -> list:
-        return [f for f in out if f.arbitration_id == self.db.ids[name]]
-
-    def signals(self, frame) -> dict:
-        d = self.db.decode(frame.arbitration_id, frame.data)
-        assert isinstance(d, OtherFrame), d
-        return d.signals
-
-    def sent_since(self, t0: float) -> list:
-        return [(t, f) for t, out in self.history if t >= t0 - 1e-9 for f in out]
-
-    def last_status(self) -> dict:
-        return self.signals([f for _, out in self.history for f in self.named(out, "GatewayStatus")][-1])
-
+from gateway_helpers import CYCLE_S, ENABLE, MODE, STAND_EXTEND, STAND_RETRACT, Bench, adopt_converged
 
 def frame_bytes(frame) -> tuple[int, bytes, bool]:
     return frame.arbitration_id, frame.data, True
@@ -1141,11 +1031,14 @@ LATE_GAPS = [0.010, 0.028, 0.043, 0.003, 0.010, 0.021, 0.006, 0.009]
 """Cycle gaps of a loaded real-time host (3-43 ms), as in test_adaptation's late cycles."""
 
 
-def _twin_margin(machine, gaps: list[float], stamped: bool) -> float:
+def _twin_margin(machine, gaps: list[float], stamped: bool, learned: bool = False) -> float:
     """Coordinated motion at full stick for 1.5 s with the gateway's cycles `gaps` apart and the rods (the twin's own
     models, integrated in 1 ms steps) sampled by their sensors on their own 10 ms clock: the largest residual ratio
-    of the twin (1 alarms) after the first 0.2 s. stamped: each frame carries its receive time (the sample's)."""
+    of the twin (1 alarms) after the first 0.2 s. stamped: each frame carries its receive time (the sample's).
+    learned: the learned check's ratio instead, armed from learners converged on the machine file's valves."""
     b = Bench(machine)
+    if learned:
+        adopt_converged(b.core)
     b.to_active()
     _twin_margin.core = b.core
     core, lag = b.core, b.core.twin_cfg.lag_s
@@ -1172,7 +1065,7 @@ def _twin_margin(machine, gaps: list[float], stamped: bool) -> float:
             frames.append((f.arbitration_id, f.data, True))
         spools = [f.spool_permille for f in b.valves(core.step(t, frames))]
         assert core.report.state is State.ACTIVE, core.report.active_faults
-        ratios.append(max(verdict.ratio for verdict in core.twin_verdicts))
+        ratios.append(max(verdict.ratio for verdict in (core.learned_verdicts if learned else core.twin_verdicts)))
     assert max(spools, key=abs) != 0
     return max(ratios[20:])
 
@@ -1195,6 +1088,14 @@ def test_readings_stamped_with_their_receive_time_are_matched_by_the_twin_at_tha
     gain_error, deadband_error = _learned_error(_twin_margin.core)
     assert gain_error < 0.002 and deadband_error < 0.5
     assert _twin_margin(machine, [CYCLE_S], stamped=False) < 0.03
+
+
+def test_the_learned_check_matches_readings_at_their_receive_time_too(machine):
+    """The same late cycles with the learned check armed (learners converged on the valves the rods follow): with
+    the frames' receive times its ratio stays under 0.05 of its alarm (0.02); matched at the cycle's time instead,
+    the learned spread's tighter allowance shows the timing error: above 0.2 (0.36)."""
+    assert _twin_margin(machine, LATE_GAPS, stamped=True, learned=True) < 0.05
+    assert _twin_margin(machine, LATE_GAPS, stamped=False, learned=True) > 0.2
 
 
 def test_nothing_is_learned_once_the_enable_is_released(machine):
@@ -1272,6 +1173,54 @@ def test_a_sensor_fault_at_rest_gives_the_coordinator_that_rods_starting_valve_a
     assert b.faults == {Fault.SENSOR_TIMEOUT_ARM} and b.core.learned_version == 2
     assert flows(b.core.coordinator.valves[1]) == flows(nominal)
     assert flows(b.core.coordinator.valves[0]) == flows(valves[0])
+
+
+def test_a_sensor_fault_before_anything_was_learned_still_hands_the_coordinator_the_starting_valve(machine):
+    """Nothing learned yet (every learner's `updates` 0) but the arm's learner holds a reading: the arm sensor going
+    silent resets that learner and the coordinator takes the arm's starting valve once (learned_version 0 -> 1), and
+    not again in the cycles the fault stays latched."""
+    b = Bench(machine)
+    b.to_active()
+    b.run(0.2)
+    assert [ln.updates for ln in b.core.learners] == [0, 0, 0] and b.core.learners[1].reading_m is not None
+    assert b.core.learned_version == 0
+    b.sensors_on[1] = False
+    b.run(0.1)
+    assert b.faults == {Fault.SENSOR_TIMEOUT_ARM} and b.core.learned_version == 1
+    assert b.core.learners[1].reading_m is None
+    b.run(0.5)
+    assert b.core.learned_version == 1
+
+
+def test_a_fault_of_one_rod_leaves_the_other_rods_learners_following_their_valves(machine):
+    """The boom's sensor goes silent while every rod moves: in FAULT the valves close, and the arm's and the stand's
+    learners (after the boom's in the loop) follow their closed valves' lag to rest and keep their readings' windows
+    (frozen, they would start the next motion with the lag of the last)."""
+    b = Bench(machine)
+    b.to_active()
+    b.run(1.0, x=0.4, y=0.6)
+    arm = b.core.learners[1]
+    assert max(arm.lagged) > 0.05
+    b.sensors_on[0] = False
+    b.run(0.1)
+    assert b.state is State.FAULT and Fault.SENSOR_TIMEOUT_BOOM in b.faults
+    b.run(0.6)
+    assert max(arm.lagged) < 1e-4
+    assert arm.reading_m == pytest.approx(b.rods[1], abs=1e-4) and arm.window_start_s > b.t - 0.15
+
+
+def test_a_claim_request_in_the_cycle_the_address_is_lost_gets_its_own_cannot_claim(machine):
+    """Not arbitrary-address capable: a lower NAME claims 0x2a and, in the same cycle, a tool asks everyone for
+    their claims. The gateway sends Cannot Claim twice that cycle: once for the loss, once as the answer."""
+    from gateway import addressing as ad
+    b = Bench(machine)
+    b.to_active()
+    lower = ad.Name(identity_number=1, function=10)
+    out = b.cycle(extra=[frame_bytes(ad.claim_frame(lower, 0x2A)), request(ad.PGN_ADDRESS_CLAIMED, da=0xFF)])
+    claims = [f for f in out if parse_id(f.arbitration_id).pgn == ad.PGN_ADDRESS_CLAIMED]
+    assert [f.arbitration_id & 0xFF for f in claims] == [ad.NULL_ADDRESS, ad.NULL_ADDRESS]
+    assert all(f.data == b.core.name.to_bytes() for f in claims)
+    assert not b.valves(out)
 
 
 def test_rods_the_geometry_cannot_place_are_a_compute_fault(machine):

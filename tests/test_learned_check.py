@@ -22,6 +22,8 @@ from sim.scenarios import build_node
 from verification.campaign import HoldOperator, draw, warm_learners
 from verification.rig import Lockstep
 
+from gateway_helpers import adopt_converged
+
 TWIN = TwinConfig()
 CFG = ad.AdaptConfig()
 
@@ -89,6 +91,44 @@ def test_an_estimate_held_at_the_learning_bound_arms_no_check(machine, field, va
     assert ad.learned_check(learner, CFG, TWIN) is None
 
 
+@pytest.mark.parametrize("field, bound", [("gain", 1.0 + TWIN.gain_tolerance), ("gain", 1.0 - TWIN.gain_tolerance),
+                                          ("deadband_permille", 80.0 + TWIN.deadband_tolerance_permille),
+                                          ("deadband_permille", 80.0 - TWIN.deadband_tolerance_permille)])
+def test_an_estimate_one_step_inside_the_learning_bound_arms_the_check(machine, field, bound):
+    """The learner's clamp puts a held estimate exactly on the bound; the nearest float inside it is a learned
+    value like any other: the check arms (either side)."""
+    for side in (0, 1):
+        learner = _converge(_learner(machine), 0.005, 1.0)
+        setattr(learner.sides[side], field, math.nextafter(bound, 1.0 if field == "gain" else 80.0))
+        assert ad.learned_check(learner, CFG, TWIN) is not None
+        setattr(learner.sides[side], field, bound)
+        assert ad.learned_check(learner, CFG, TWIN) is None
+
+
+def test_a_spread_exactly_at_the_convergence_limits_counts_as_converged(machine):
+    """Limits 1/64 and 2.5 per mille (exact in binary), each side's spread exactly on them: armed, with the
+    tolerances three spreads (4.69 %, 7.5 per mille)."""
+    cfg = replace(CFG, converged_gain_sd=1.0 / 64.0, converged_deadband_sd_permille=2.5)
+    check = ad.learned_check(_converge(_learner(machine), 1.0 / 64.0, 2.5), cfg, TWIN)
+    assert check is not None
+    assert check.twin.gain_tolerance == 3.0 / 64.0 and check.twin.deadband_tolerance_permille == 7.5
+
+
+def test_the_tolerances_follow_the_configured_sigmas_and_floors(machine):
+    """check_sigmas 4 with spreads 0.5 % / 0.5 per mille: 2 % (four spreads) and the 3 per mille floor (four
+    spreads are 2); floors 0.5 % / 0.5 per mille with spreads 0.1 % / 0.1 per mille: three spreads, 0.5 % and
+    0.5 per mille (the floors), the deadband's speed from 0.5 per mille."""
+    check = ad.learned_check(_converge(_learner(machine), 0.005, 0.5), replace(CFG, check_sigmas=4.0), TWIN)
+    assert check.twin.gain_tolerance == pytest.approx(0.02)
+    assert check.twin.deadband_tolerance_permille == 3.0
+    low = replace(CFG, check_gain_floor=0.005, check_deadband_floor_permille=0.5)
+    learner = _converge(_learner(machine), 0.001, 0.1)
+    check = ad.learned_check(learner, low, TWIN)
+    assert check.twin.gain_tolerance == 0.005 and check.twin.deadband_tolerance_permille == 0.5
+    q = 1.03 * learner.nominal_full_l_min * 0.5 / (1000.0 - 85.0)
+    assert check.open_speeds_m_s[0] == pytest.approx(velocity_for_flow_m_s(machine.cylinders[1], q))
+
+
 def test_the_check_can_be_switched_off(machine):
     learner = _converge(_learner(machine), 0.005, 1.0)
     assert ad.learned_check(learner, replace(CFG, check=False), TWIN) is None
@@ -111,6 +151,125 @@ def test_the_learned_model_is_trusted_only_where_the_learner_learns(machine, spo
     learner = _learner(machine, 1)
     assert ad.learned_model_holds(learner, CFG, TWIN.deadband_tolerance_permille, spool, reading,
                                   pump_limited) is holds
+
+
+@pytest.mark.parametrize("spool, reading, pump_limited, learned, speed", [
+    (400.0, 0.7, False, True, 0.011),        # extending where the learner learns: its tolerances, its extend speed
+    (-400.0, 0.7, False, True, 0.013),       # retracting: its retract speed
+    (0.0, 0.7, False, True, 0.0),            # closed: no deadband speed
+    (400.0, 0.03, False, False, 0.021),      # in a cushion: the machine file's twin, its extend speed
+    (-400.0, 1.38, False, False, 0.023),     # ... its retract speed
+    (-97.0, 0.7, False, False, 0.023),       # the deadband's uncertain zone
+    (-400.0, 0.7, True, False, 0.023),       # the pump near its limit
+    (0.0, 0.7, True, False, 0.0),
+])
+def test_each_cycle_is_judged_with_the_learners_rule_only_where_it_learns(machine, spool, reading, pump_limited,
+                                                                        learned, speed):
+    """learned_rule: the learned tolerances and deadband speeds where the learner learns, the machine file's
+    twin's (TwinConfig, RodModel.deadband_speed_m_s) elsewhere; the speed of the side the spool opens (each
+    side's differs: the annulus moves faster per flow), none with the valve closed."""
+    learner = _converge(_learner(machine), 0.005, 1.0)
+    check = replace(ad.learned_check(learner, CFG, TWIN), open_speeds_m_s=(0.011, 0.013))
+    settings, got = ad.learned_rule(check, learner, CFG, TWIN, (0.021, 0.023), spool, reading, pump_limited)
+    assert settings is (check.twin if learned else TWIN)
+    assert got == speed
+
+
+def _bench_with_learned_gain(machine, gain: float, **config):
+    """gateway_helpers.Bench (the rods move as the machine file's valves say) with converged learners that
+    hold every section `gain` times the machine file's flow: the learned check is armed and the truth lies
+    (gain - 1) outside it."""
+    from gateway_helpers import Bench
+
+    b = Bench(machine, GatewayConfig(**config))
+    adopt_converged(b.core, gain)
+    return b
+
+
+def _manual_full_levers(b, seconds: float) -> tuple[int, float]:
+    """Manual mode, the boom and arm levers and the stand's extend button full: (cycles the pump shared its flow,
+    the learned check's largest ratio)."""
+    from gateway.kinematics import modes
+    from gateway_helpers import ENABLE, MODE, STAND_EXTEND
+
+    b.to_ready()
+    b.run(0.04, buttons={MODE: 1})
+    b.run(0.04, buttons={})
+    b.run(0.04, buttons={ENABLE: 1})
+    b.stick(x=-1.0, y=1.0, buttons={ENABLE: 1, STAND_EXTEND: 1})
+    shared, worst = 0, 0.0
+    for _ in range(round(seconds / 0.01)):
+        b.cycle()
+        assert b.state is State.ACTIVE, b.faults
+        shared += bool(b.core.report.flags & int(modes.Mode.PUMP_FLOW))
+        worst = max(worst, *(v.ratio for v in b.core.learned_verdicts))
+    return shared, worst
+
+
+def test_where_the_pump_shares_its_flow_the_learned_check_allows_what_the_twin_allows(machine):
+    """Learned valves 7.5 % stronger than the sections really are. Manual mode, all three levers full in the
+    standard speed mode: the 300 L/min pump is shared for the first 0.6 s, where the learned model (no pump
+    sharing learned) is not trusted: no fault in 1 s, the largest ratio near 0.5 (judged by the learned spread,
+    NOT_RESPONDING at 0.7 s). The same learned valves on a coordinated line, pump free: NOT_RESPONDING."""
+    shared, worst = _manual_full_levers(_bench_with_learned_gain(machine, 1.075), 1.0)
+    assert shared > 40 and 0.3 < worst < 0.7
+    b = _bench_with_learned_gain(machine, 1.075)
+    b.to_active()
+    b.run(2.5, x=1.0)
+    assert b.state is State.FAULT and b.faults & {Fault.NOT_RESPONDING_BOOM, Fault.NOT_RESPONDING_ARM,
+                                                  Fault.NOT_RESPONDING_STAND}
+
+
+def test_in_a_cylinders_own_end_cushion_the_learned_check_allows_what_the_twin_allows(machine):
+    """The cylinders throttle their last 60 mm (the rods 15 % slower there than the valve says), which the learner
+    does not learn. Learned valves equal to the machine file's; the stand retracts into its end cushion down to the
+    coordinator's stop margin: no fault (the largest learned ratio 0.66, judged by the machine file's tolerances
+    there; by the learned spread, NOT_RESPONDING_STAND at 1.56 s)."""
+    from gateway_helpers import Bench
+
+    class Cushioned(Bench):
+        def cycle(self, *args, **kwargs):
+            before = list(self.rods)
+            out = super().cycle(*args, **kwargs)
+            for i, cyl in enumerate(self.machine.cylinders):
+                if before[i] < 0.06 or before[i] > cyl.stroke_m - 0.06:
+                    self.rods[i] = before[i] + (self.rods[i] - before[i]) * 0.85
+            return out
+
+    b = Cushioned(machine)
+    adopt_converged(b.core)
+    b.rods[2] = 0.12
+    b.to_active()
+    b.stick(x=-1.0)                                     # at this pose, pulling in retracts the stand
+    worst = 0.0
+    for _ in range(250):
+        b.cycle()
+        assert b.state is State.ACTIVE, b.faults
+        worst = max(worst, b.core.learned_verdicts[2].ratio)
+    assert b.rods[2] < 0.035 and b.core.learned_twins[2] is not None
+    assert 0.4 < worst < 0.85
+
+
+def test_a_check_whose_learner_no_longer_counts_as_converged_ends_quietly(machine):
+    """Armed on every rod while a line runs (ratios above 0), the coordinator then takes learners of which the
+    arm's retract spread has grown past the 1.2 % limit: the arm's check ends (no twin, the quiet verdict), the
+    boom's and the stand's go on with their own windows and ratios, and nothing is raised."""
+    import copy
+    from gateway import plausibility as pl
+
+    b = _bench_with_learned_gain(machine, 1.0)
+    b.to_active()
+    b.run(1.0, x=0.5)
+    twins = list(b.core.learned_twins)
+    assert min(v.ratio for v in b.core.learned_verdicts) > 0.0
+    learners = copy.deepcopy(b.core.learners)
+    learners[1].sides[1].p_gg = 0.013 ** 2
+    b.core.adopt_learners(learners)
+    assert b.core.learned_twins[1] is None and b.core.learned_verdicts[1] is pl.QUIET
+    assert b.core.learned_twins[0] is twins[0] and b.core.learned_twins[2] is twins[2]
+    assert b.core.learned_verdicts[0].ratio > 0.0 and b.core.learned_verdicts[2].ratio > 0.0
+    b.run(0.5)
+    assert b.state is State.ACTIVE and b.core.learned_verdicts[1] is pl.QUIET
 
 
 def _case(machine, warm, index: int, *, check: bool = True):
