@@ -516,12 +516,12 @@ class GatewayCore:
         cfg = self.config.adaptation
         pump_limited = ad.near_pump_limit([m.valve for m in models], spools, pump_l_min, cfg)
         verdicts = list(self.learned_verdicts)
-        for i, (twin, check, source) in enumerate(zip(self.learned_twins, self._learned_checks, safety.CYLINDERS)):
-            if twin is None or check is None:
-                continue
-            if source in latched:
+        for i, source in enumerate(safety.CYLINDERS):
+            if source in latched:                    # ended, and not stepped: its windows hold the fault
                 self.learned_twins[i] = self._learned_checks[i] = None
                 verdicts[i] = pl.QUIET
+        for i, (twin, check) in enumerate(zip(self.learned_twins, self._learned_checks)):
+            if twin is None or check is None:
                 continue
             tcfg, open_speed = ad.learned_rule(check, self.learners[i], cfg, self.twin_cfg, self._open_speeds[i],
                                                float(spools[i]), twin.reading_m, pump_limited)
