@@ -468,6 +468,27 @@ def test_one_section_beyond_its_full_flow_scales_every_section():
     assert scale == 1.0 and scaled == (0.1, 0.05, 0.0)
 
 
+def test_a_coordinator_with_other_valves_plans_the_same_motion_through_them():
+    """with_valves (the online learner's hand-over): the same pipeline, the same rod velocities, each spool now the
+    given section's inverse (sections 10 % stronger and with a 90 per mille deadband); the original keeps its own."""
+    from gateway.valve import ValveCharacteristic
+
+    coord = co.Coordinator(M)
+    stronger = tuple(ValveCharacteristic(v.flow_at_full_l_min * 1.1, 90.0, v.min_flow_l_min) for v in machine_valves(M))
+    other = coord.with_valves(stronger)
+    assert other.valves == stronger and coord.valves == tuple(machine_valves(M))
+    assert other.machine is coord.machine and other.config == coord.config
+    rods = (0.08, -0.04, 0.02)
+    spools, _, _ = other._to_spools(rods, False)
+    mine, _, _ = coord._to_spools(rods, False)
+    flows = flow_l_min(M, rods)
+    assert spools == pytest.approx(tuple(v.spool_permille(f) for v, f in zip(stronger, flows)))
+    assert spools != pytest.approx(mine)
+    _, outs = run(other, pose_at(6.0), co.Command(0.0, 0.6), 30)
+    _, base = run(coord, pose_at(6.0), co.Command(0.0, 0.6), 30)
+    assert outs[-1].rod_velocity_m_s == pytest.approx(base[-1].rod_velocity_m_s, abs=1e-12)
+
+
 # --- manual mode ----------------------------------------------------------------------------------------------------
 
 def manual(coord, pose, command, cycles=100, diverter=False, state=None):

@@ -1192,6 +1192,28 @@ def test_a_sensor_fault_before_anything_was_learned_still_hands_the_coordinator_
     assert b.core.learned_version == 1
 
 
+def test_a_window_that_closes_in_the_cycle_a_check_alarms_teaches_nothing(machine):
+    """At rest after a line the arm's learner still learns from its valve's lag tail, a window every 0.1 s. A 30 mm
+    step of the arm's reading trips the twin (NOT_RESPONDING_ARM) in the cycle it arrives; stepped in each of 12
+    consecutive cycles, at least one of them closes a window that the learner learns from without the step, and
+    in none does the learner learn in that cycle (the step's window is the fault's, not the valve's)."""
+    closes = 0
+    for offset in range(12):
+        learned = []
+        for step_m in (0.0, 0.03):
+            b = Bench(machine)
+            b.to_active()
+            b.run(1.0, y=0.5)
+            b.run(0.6 + offset * CYCLE_S, y=0.0)
+            before = b.core.learners[1].updates
+            b.rods[1] += step_m
+            b.cycle()
+            learned.append(b.core.learners[1].updates - before)
+        assert Fault.NOT_RESPONDING_ARM in b.faults and learned[1] == 0
+        closes += learned[0]
+    assert closes >= 1
+
+
 def test_a_fault_of_one_rod_leaves_the_other_rods_learners_following_their_valves(machine):
     """The boom's sensor goes silent while every rod moves: in FAULT the valves close, and the arm's and the stand's
     learners (after the boom's in the loop) follow their closed valves' lag to rest and keep their readings' windows

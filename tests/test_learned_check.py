@@ -160,6 +160,7 @@ def test_the_learned_model_is_trusted_only_where_the_learner_learns(machine, spo
     (400.0, 0.03, False, False, 0.021),      # in a cushion: the machine file's twin, its extend speed
     (-400.0, 1.38, False, False, 0.023),     # ... its retract speed
     (-97.0, 0.7, False, False, 0.023),       # the deadband's uncertain zone
+    (1.0, 0.7, False, False, 0.021),         # ... the smallest extend command in it
     (-400.0, 0.7, True, False, 0.023),       # the pump near its limit
     (0.0, 0.7, True, False, 0.0),
 ])
