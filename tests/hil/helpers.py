@@ -32,6 +32,8 @@ RCVBUF = 8 * 1024 * 1024
 _IDS = GatewayDatabase().ids
 """Every frame id of the packaged DBC with the default addresses, as `gateway run` uses them."""
 GATEWAY_SA = _IDS["GatewayStatus"] & 0xFF
+MARKER_ID = 0x18FFAAFE
+"""Bench.wait_recording's marker: proprietary B PGN 0xFFAA from the null address, which no node here answers."""
 ID_BJM1 = _IDS["BJM1"]
 ID_SENSORS = tuple(_IDS[m] for m in SENSOR_MESSAGES)
 ID_BOOM = ID_SENSORS[0]
@@ -170,6 +172,20 @@ class Bench:
 
     def candump(self, name: str = "candump", filters: str = "") -> Proc:
         return self.start(name, [need("candump"), "-L", "-r", str(RCVBUF), self.channel + filters])
+
+    def wait_recording(self, dump: Proc, timeout_s: float = 15.0) -> None:
+        """Until `dump` records: a marker frame from the null address (MARKER_ID) sent every 0.2 s until it is in
+        the dump's file (candump flushes each line). Without it a stalled guest can start the gateway before
+        candump has bound its socket, and the dump misses the gateway's first frames. The dump's filters must pass
+        source address 0xFE."""
+        deadline = time.monotonic() + timeout_s
+        marker = f"{MARKER_ID:08X}#"
+        while time.monotonic() < deadline:
+            run_tool([need("cansend"), self.channel, marker + "00"])
+            time.sleep(0.2)
+            if marker in dump.out_path.read_text(errors="replace"):
+                return
+        raise AssertionError(f"{dump.name} recorded nothing within {timeout_s:.0f} s\n{dump.describe()}")
 
     def describe(self) -> str:
         return "\n".join(p.describe() for p in self.procs)

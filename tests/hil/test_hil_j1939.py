@@ -88,6 +88,7 @@ def _requests(ch: str, sim, res: dict) -> None:
 
 def test_kernel_j1939_peer_gets_every_request_answered(bench, figures):
     dump = bench.candump(filters=",0000002A:000000FF,000000FE:000000FF,000000F9:000000FF,0000F900:0000FF00")
+    bench.wait_recording(dump)
     gw, sim = start_pair(bench, "approach", sim_duration_s=60.0)
     bench.monitor.wait_for("the valves to move", moving, 25.0, bench)
     bench.stop_monitor()
@@ -108,7 +109,7 @@ def test_kernel_j1939_peer_gets_every_request_answered(bench, figures):
     fields = soft[1:].decode("ascii").split("*")
     res.update(soft=fields[:soft[0]], ci=ci.decode("ascii"))
     figures(res)
-    first = recs[0]
+    first = next(r for r in recs if r.fid & 0xFF == GATEWAY_SA)
     assert first.fid == 0x18EEFF2A, f"the gateway's first frame is not its address claim: {first.line}"
     assert first.data == claim, "the claim at start and the answer carry different NAMEs"
     assert sum(r.fid == 0x18EEFF2A for r in recs) == 2, "one claim at start, one answer: no other claim"
