@@ -250,7 +250,8 @@ def test_vcan_flood(vcan_channel, tmp_path):
     rec_bus = Monitor(vcan_channel, source_addresses=(GATEWAY_SA, *SIM_SAS), rcvbuf=RECORDER_RCVBUF)
     dump_path = tmp_path / "flood.log"
     with open(dump_path, "wb") as out:
-        dump = subprocess.Popen([need("candump"), "-L", f"{vcan_channel},{fm.FLOOD_ID:08X}:1FFFFFFF"], stdout=out)
+        dump = subprocess.Popen([need("candump"), "-L", "-r", str(RECORDER_RCVBUF),       # a stalled guest
+                                 f"{vcan_channel},{fm.FLOOD_ID:08X}:1FFFFFFF"], stdout=out)  # must not drop any
     per_s = fm.BUS_BITRATE / fm.frame_bits(8)
     n = round(WINDOW_S * per_s)
     try:
