@@ -5,6 +5,7 @@ simulated machine's healthy mismatch, and ends with a fault of the rod."""
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from dataclasses import replace
@@ -12,8 +13,10 @@ from dataclasses import replace
 import pytest
 
 from gateway import adaptation as ad
+from gateway import plausibility as pl
 from gateway.config import GatewayConfig
 from gateway.core import GatewayCore
+from gateway.kinematics import modes
 from gateway.plausibility import TwinConfig
 from gateway.safety import Fault, State
 from gateway.valve import machine_valves, velocity_for_flow_m_s
@@ -22,7 +25,7 @@ from sim.scenarios import build_node
 from verification.campaign import HoldOperator, draw, warm_learners
 from verification.rig import Lockstep
 
-from gateway_helpers import adopt_converged
+from gateway_helpers import ENABLE, MODE, STAND_EXTEND, Bench, adopt_converged
 
 TWIN = TwinConfig()
 CFG = ad.AdaptConfig()
@@ -180,8 +183,6 @@ def _bench_with_learned_gain(machine, gain: float, **config):
     """gateway_helpers.Bench (the rods move as the machine file's valves say) with converged learners that
     hold every section `gain` times the machine file's flow: the learned check is armed and the truth lies
     (gain - 1) outside it."""
-    from gateway_helpers import Bench
-
     b = Bench(machine, GatewayConfig(**config))
     adopt_converged(b.core, gain)
     return b
@@ -190,9 +191,6 @@ def _bench_with_learned_gain(machine, gain: float, **config):
 def _manual_full_levers(b, seconds: float) -> tuple[int, float]:
     """Manual mode, the boom and arm levers and the stand's extend button full: (cycles the pump shared its flow,
     the learned check's largest ratio)."""
-    from gateway.kinematics import modes
-    from gateway_helpers import ENABLE, MODE, STAND_EXTEND
-
     b.to_ready()
     b.run(0.04, buttons={MODE: 1})
     b.run(0.04, buttons={})
@@ -226,8 +224,6 @@ def test_in_a_cylinders_own_end_cushion_the_learned_check_allows_what_the_twin_a
     does not learn. Learned valves equal to the machine file's; the stand retracts into its end cushion down to the
     coordinator's stop margin: no fault (the largest learned ratio 0.66, judged by the machine file's tolerances
     there; by the learned spread, NOT_RESPONDING_STAND at 1.56 s)."""
-    from gateway_helpers import Bench
-
     class Cushioned(Bench):
         def cycle(self, *args, **kwargs):
             before = list(self.rods)
@@ -255,9 +251,6 @@ def test_a_check_whose_learner_no_longer_counts_as_converged_ends_quietly(machin
     """Armed on every rod while a line runs (ratios above 0), the coordinator then takes learners of which the
     arm's retract spread has grown past the 1.2 % limit: the arm's check ends (no twin, the quiet verdict), the
     boom's and the stand's go on with their own windows and ratios, and nothing is raised."""
-    import copy
-    from gateway import plausibility as pl
-
     b = _bench_with_learned_gain(machine, 1.0)
     b.to_active()
     b.run(1.0, x=0.5)
@@ -364,8 +357,6 @@ def test_a_fault_of_the_rod_ends_its_check_until_its_learner_has_converged_again
 def test_a_rod_is_checked_although_the_rod_before_it_is_not_armed(machine, warm):
     """The boom's learner not converged (its check off), the arm's and the stand's armed: case 625's arm fault is
     still caught by the arm's learned check within 0.5 s."""
-    import copy
-
     partial = copy.deepcopy(warm)
     for side in partial[0].sides:
         side.p_gg, side.p_dd = 0.04 ** 2, 6.0 ** 2
