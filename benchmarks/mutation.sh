@@ -106,7 +106,8 @@ EOF
 cd "$WORK"
 if [ -n "${MUTATION_SEED:-}" ]; then
     # mutmut 3.10 keeps a verdict while its function's source hash is unchanged and re-runs only mutants without one;
-    # the seeded files are older than the copied sources, so mutmut regenerates the mutants and merges by that hash
+    # the seeded mutant file is dated 1970, older than the copied source, so mutmut regenerates the mutants and
+    # merges the verdicts by that hash
     set -f
     "$PY" - "$WORK" $MUTATE -- $MUTATION_SEED <<'PYEOF'
 import json, os, shutil, sys
@@ -124,6 +125,8 @@ for module in modules:
             merged, source = data, seed
         elif data["hash_by_function_name"] == merged["hash_by_function_name"]:
             merged["exit_code_by_key"].update({k: v for k, v in data["exit_code_by_key"].items() if v is not None})
+        else:
+            print(f"not seeded from {seed}: {module} there is another version than in {source}")
     if merged is None:
         continue
     kept = {k: (v if v == 1 else None) for k, v in merged["exit_code_by_key"].items()}
