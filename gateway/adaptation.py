@@ -365,5 +365,5 @@ def _update(learner: RodLearner, cfg: AdaptConfig, gain_tol: float, deadband_tol
 
 
 __all__ = ["AdaptConfig", "BOUNDS", "LearnedCheck", "ONE_SIDED", "RodLearner", "SideEstimate", "in_cushion",
-           "in_uncertain_zone", "learned_check", "learned_model_holds", "learned_sides", "learners",
+           "in_uncertain_zone", "learned_check", "learned_model_holds", "learned_rule", "learned_sides", "learners",
            "near_pump_limit", "reset", "step", "valve"]

@@ -206,7 +206,9 @@ class GatewayCore:
                 learned = calibrated_valves(self.machine, self.learned)
             else:
                 LOG.error("%s: not used, the coordinator learns from its starting valves again", problem)
-        self.learners = (ad.learners(self.machine.cylinders, [m.valve for m in self.rod_models], valves,
+        self._model_valves = tuple(m.valve for m in self.rod_models)
+        """The machine file's valves (the twin's), for the learner's pump margin."""
+        self.learners = (ad.learners(self.machine.cylinders, self._model_valves, valves,
                                      self.twin_cfg.gain_tolerance, tol, learned) if cfg.adaptation.enabled else ())
         """Each rod's online valve learner (gateway.adaptation); empty when [adaptation] enabled = false."""
         self.learned_twins: list[pl.RodTwin | None] = [None] * n
@@ -215,6 +217,8 @@ class GatewayCore:
         self._learned_checks: list[ad.LearnedCheck | None] = [None] * n
         self._learned_models = self.rod_models
         """The valves the coordinator plans with, as the learned check's rod models."""
+        self._learned_valves = self._model_valves
+        """The same valves, for the learned check's pump margin."""
         self.learned_verdicts: tuple[pl.RodVerdict, ...] = (pl.QUIET,) * n
         self._learned_pending = False
         """Learned since the coordinator last took the learners' valves: it takes them at rest, so that
@@ -511,10 +515,9 @@ class GatewayCore:
         twin's: NOT_RESPONDING). A fault of the rod ends it until the rod's learner has converged again."""
         if not any(self.learned_twins):
             return
-        models = self._learned_models
-        targets = pl.target_velocities(models, spools, pump_l_min)
+        targets = pl.target_velocities(self._learned_models, spools, pump_l_min)
         cfg = self.config.adaptation
-        pump_limited = ad.near_pump_limit([m.valve for m in models], spools, pump_l_min, cfg)
+        pump_limited = ad.near_pump_limit(self._learned_valves, spools, pump_l_min, cfg)
         verdicts = list(self.learned_verdicts)
         for i, source in enumerate(safety.CYLINDERS):
             if source in latched:                    # ended, and not stepped: its windows hold the fault
@@ -542,7 +545,7 @@ class GatewayCore:
         cfg, twin = self.config.adaptation, self.twin_cfg
         fit = self.supervisor.state == safety.State.ACTIVE and not self.supervisor.active
         if fit and any(spools):
-            fit = not ad.near_pump_limit([m.valve for m in self.rod_models], spools, pump_l_min, cfg)
+            fit = not ad.near_pump_limit(self._model_valves, spools, pump_l_min, cfg)
         learned = False
         for i, (learner, source) in enumerate(zip(self.learners, safety.CYLINDERS)):
             if source in latched:
@@ -568,6 +571,7 @@ class GatewayCore:
                        for learner, model in zip(self.learners, self.rod_models))
         self.coordinator = self.coordinator.with_valves(valves)
         self._learned_models = tuple(pl.RodModel(v, c) for v, c in zip(valves, self.machine.cylinders))
+        self._learned_valves = valves
         verdicts = list(self.learned_verdicts)
         for i, learner in enumerate(self.learners):
             check = ad.learned_check(learner, self.config.adaptation, self.twin_cfg)
